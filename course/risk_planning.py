@@ -1,0 +1,685 @@
+"""Planning for criteria other than the mean.
+
+Two families of criteria are treated, following the questions at the end of Chapter 1.
+
+* **Entropic criteria** (the generalized means of Chapters 5-6): the entropic value
+  :math:`J_\\beta(W) = \\frac1\\beta \\log \\mathbb{E}\\, e^{\\beta W}` of the return.  Because the
+  exponential turns a sum into a product, it is optimized exactly by a backward induction over
+  the original states, and a deterministic Markov policy is optimal:
+  :func:`entropic_backward_induction`.  The optimal policy is piecewise constant in
+  :math:`\\beta`; :func:`entropic_front` finds the pieces and their breakpoints.
+
+* **Criteria that need memory** (Exercise 1.5): the probability :math:`\\mathbb{P}(W \\ge u)` of
+  reaching a threshold and the conditional value at risk of the return.  No Markov policy is
+  optimal in general, but the pair (state, reward collected so far) is a sufficient statistic:
+  a backward induction on this augmented state is exact over *all* history-dependent policies
+  (:func:`optimize_threshold`, :func:`optimize_cvar`).  The optimal policies are returned as
+  :class:`RewardSumPolicy` objects that can be simulated.
+
+Time is 0-based as everywhere in the library: ``V[t]`` is the book's :math:`V_{t+1}` and
+``V[H] = 0``.  Gains are maximized; ``beta < 0`` is risk-averse and ``beta > 0`` risk-seeking.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .dp import TIE_RTOL, backward_induction
+from .mdp import FiniteMDP
+from .policies import HistoryPolicy, as_randomized
+
+__all__ = ["EntropicSolution", "entropic_backward_induction", "entropic_evaluate",
+           "entropic_policy_value", "FrontPiece",
+           "entropic_front", "RewardSumPolicy", "ThresholdSolution", "optimize_threshold",
+           "CvarSolution", "optimize_cvar"]
+
+#: Relative tolerance below which two partial sums of rewards are considered equal.
+SUM_RTOL = 1e-9
+
+#: Default bound on the number of distinct partial sums of rewards at one time.
+MAX_SUMS = 200_000
+
+#: Rough bound on the number of float64 entries of a temporary array in the augmented inductions.
+_BLOCK_ENTRIES = 1 << 22
+
+
+def _greedy(Q: np.ndarray, tol: float, axis: int) -> tuple[np.ndarray, np.ndarray]:
+    """Maxima of Q along ``axis`` and the lowest index within ``tol`` of the maximum.
+
+    The same tie rule as :func:`course.dp.backward_induction`: actions whose values differ by
+    rounding only are tied, and the lowest index wins; the returned maxima are exact.
+    """
+    best = Q.max(axis=axis)
+    choice = np.argmax(Q >= np.expand_dims(best, axis) - tol, axis=axis)
+    return best, choice
+
+
+def _readonly(arr: np.ndarray) -> np.ndarray:
+    arr = np.ascontiguousarray(arr)
+    arr.flags.writeable = False
+    return arr
+
+
+# =============================================================================== entropic
+
+def _check_beta(beta, name: str = "beta") -> float:
+    try:
+        value = float(beta)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a real number, got {beta!r}") from None
+    if not np.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value}; the limits beta = -inf / +inf are "
+                         f"the worst-case and best-case criteria, not entropic ones")
+    return value
+
+
+def _entropic_average(weights: np.ndarray, y: np.ndarray, beta: float) -> np.ndarray:
+    """:math:`\\frac1\\beta \\log \\sum_k w_k e^{\\beta y_k}` along the last axis, computed stably.
+
+    ``weights`` are nonnegative; they are divided by their sum, since rows of a kernel or a policy
+    sum to 1 only within the validation tolerance.  Entries of zero weight are ignored whatever
+    ``y`` holds there.  The exponent is shifted by the extreme
+    point that dominates (the largest ``y`` if ``beta > 0``, the smallest if ``beta < 0``), so that
+    every exponential lies in (0, 1].  When the weighted sum of these exponentials is close to 1
+    (small ``|beta|``), its logarithm is computed as ``log1p`` of a sum of ``expm1``: the result
+    then keeps full relative accuracy as ``beta -> 0`` instead of losing digits in ``log(1 + x)``.
+    """
+    positive = weights > 0
+    if beta > 0:
+        pivot = np.max(np.where(positive, y, -np.inf), axis=-1, keepdims=True)
+    else:
+        pivot = np.min(np.where(positive, y, np.inf), axis=-1, keepdims=True)
+    z = beta * np.where(positive, y - pivot, 0.0)  # <= 0 wherever the weight is positive
+    total = weights.sum(axis=-1)
+    direct = (weights * np.exp(z)).sum(axis=-1) / total
+    near_one = (weights * np.expm1(z)).sum(axis=-1) / total
+    with np.errstate(divide="ignore"):
+        log_part = np.where(direct < 0.5, np.log(direct), np.log1p(np.maximum(near_one, -1.0)))
+    return pivot[..., 0] + log_part / beta
+
+
+def _entropic_q(mdp: FiniteMDP, t: int, V_next: np.ndarray, beta: float) -> np.ndarray:
+    """Entropic action values at time t, shape (S, A); forbidden actions get -inf."""
+    y = mdp.r[t] + V_next[None, None, :]
+    Q = _entropic_average(mdp.P[t], y, beta)
+    return np.where(mdp.allowed[t], Q, -np.inf)
+
+
+@dataclass(frozen=True, eq=False)
+class EntropicSolution:
+    """Result of :func:`entropic_backward_induction` (same fields as ``dp.Solution``, plus beta).
+
+    Attributes
+    ----------
+    V : ndarray, shape (H+1, S)
+        ``V[t, s]`` is the optimal entropic value :math:`\\frac1\\beta\\log\\mathbb{E}_{t,s}
+        e^{\\beta W_{t:H}}` of the reward-to-go from (0-based) time t; ``V[H] = 0``.
+    Q : ndarray, shape (H, S, A)
+        Entropic action values; ``-inf`` for forbidden actions.
+    policy : ndarray of int, shape (H, S)
+        An optimal deterministic Markov policy (ties go to the lowest action index).
+    value : float
+        Entropic value of the return from ``mu``, :math:`\\frac1\\beta\\log\\sum_s \\mu(s)
+        e^{\\beta V_0(s)}`.
+    beta : float
+        The risk parameter.
+    """
+
+    V: np.ndarray
+    Q: np.ndarray
+    policy: np.ndarray
+    value: float
+    beta: float
+
+
+def entropic_backward_induction(mdp: FiniteMDP, beta: float) -> EntropicSolution:
+    """Optimal policy for the entropic criterion :math:`J_\\beta(W)` (Chapters 5-6).
+
+    The recursion, for t = H-1 down to 0 (0-based),
+
+    .. math:: Q_t(s, a) = \\frac1\\beta \\log \\sum_{s'} P_t(s' \\mid s, a)
+              \\exp\\big(\\beta\\,(r_t(s, a, s') + V_{t+1}(s'))\\big), \\qquad
+              V_t(s) = \\max_a Q_t(s, a),
+
+    is exact because, under a Markov policy, the exponential of the reward-to-go factorizes along
+    the trajectory (Proposition 1.15): the entropic value of :math:`R_t + W_{t+1:H}` given the next
+    state is :math:`r_t + V_{t+1}`, and :math:`y \\mapsto J_\\beta` is nondecreasing.  The greedy
+    policy is therefore optimal over all policies, history-dependent ones included.
+
+    Parameters
+    ----------
+    mdp : FiniteMDP
+    beta : float
+        Finite risk parameter: ``beta < 0`` risk-averse, ``beta > 0`` risk-seeking.  ``beta = 0``
+        is the mean, and returns the solution of :func:`course.dp.backward_induction`.
+
+    Returns
+    -------
+    EntropicSolution
+
+    Notes
+    -----
+    The log-sum-exp is shifted by the dominant extreme next value (see ``_entropic_average``), so
+    nothing overflows even for ``|beta|`` of several tens with returns of order ``H``; as
+    ``beta -> 0`` the values converge to those of backward induction with an error of order
+    ``|beta| * (range of W)^2 / 8`` (Hoeffding's lemma).  Ties between actions go to the lowest
+    index, as in :func:`course.dp.backward_induction`.
+
+    Raises
+    ------
+    ValueError
+        If ``beta`` is not a finite number.
+    """
+    beta = _check_beta(beta)
+    if beta == 0.0:
+        sol = backward_induction(mdp)
+        return EntropicSolution(V=sol.V, Q=sol.Q, policy=sol.policy, value=float(sol.value), beta=0.0)
+    H, S, A = mdp.horizon, mdp.n_states, mdp.n_actions
+    V = np.zeros((H + 1, S))
+    Q = np.empty((H, S, A))
+    policy = np.empty((H, S), dtype=np.int64)
+    for t in range(H - 1, -1, -1):
+        Q[t] = _entropic_q(mdp, t, V[t + 1], beta)
+        tol = TIE_RTOL * (float(np.abs(mdp.r[t]).max()) + float(np.abs(V[t + 1]).max()))
+        V[t], policy[t] = _greedy(Q[t], tol, axis=1)
+    value = float(_entropic_average(mdp.mu, V[0], beta))
+    return EntropicSolution(V=_readonly(V), Q=_readonly(Q), policy=_readonly(policy), value=value, beta=beta)
+
+
+def entropic_evaluate(mdp: FiniteMDP, policy, beta: float) -> np.ndarray:
+    """Entropic values :math:`\\frac1\\beta\\log\\mathbb{E}_{t,s}^\\pi e^{\\beta W_{t:H}}` of a Markov policy.
+
+    Parameters
+    ----------
+    mdp : FiniteMDP
+    policy : array_like
+        Deterministic (H, S) ints or randomized (H, S, A) probabilities.
+    beta : float
+        Finite risk parameter; ``beta = 0`` gives the expected reward-to-go.
+
+    Returns
+    -------
+    ndarray, shape (H+1, S)
+        ``V[t, s]`` for 0-based t, with ``V[H] = 0``.  The entropic value of the return from
+        ``mu`` is ``_entropic_average(mdp.mu, V[0], beta)``, see :func:`entropic_policy_value`.
+    """
+    beta = _check_beta(beta)
+    probs = as_randomized(mdp, policy)
+    H, S = mdp.horizon, mdp.n_states
+    V = np.zeros((H + 1, S))
+    for t in range(H - 1, -1, -1):
+        if beta == 0.0:
+            Q = mdp.expected_reward[t] + mdp.P[t] @ V[t + 1]
+            V[t] = (probs[t] * np.where(probs[t] > 0, Q, 0.0)).sum(-1)
+        else:
+            Q = _entropic_average(mdp.P[t], mdp.r[t] + V[t + 1][None, None, :], beta)
+            V[t] = _entropic_average(probs[t], Q, beta)
+    return V
+
+
+def entropic_policy_value(mdp: FiniteMDP, policy, beta: float) -> float:
+    """Entropic value :math:`J_\\beta` of the return of a Markov policy from ``mu`` (a float)."""
+    V0 = entropic_evaluate(mdp, policy, beta)[0]
+    if float(beta) == 0.0:
+        return float(mdp.mu @ V0)
+    return float(_entropic_average(mdp.mu, V0, float(beta)))
+
+
+# --------------------------------------------------------------------------------- front
+
+@dataclass(frozen=True, eq=False)
+class FrontPiece:
+    """One piece of the entropic front: a policy optimal for every beta in [beta_low, beta_high].
+
+    Attributes
+    ----------
+    beta_low, beta_high : float
+        Ends of the piece; consecutive pieces share an end (a breakpoint).
+    policy : ndarray of int, shape (H, S)
+        The optimal deterministic Markov policy on the piece (its actions in states that it never
+        reaches from ``mu`` are those found at one beta of the piece).
+    value_low, value_high : float
+        Entropic value of the return of ``policy`` from ``mu`` at ``beta_low`` and ``beta_high``.
+    """
+
+    beta_low: float
+    beta_high: float
+    policy: np.ndarray
+    value_low: float
+    value_high: float
+
+
+def _reached(mdp: FiniteMDP, policy: np.ndarray) -> np.ndarray:
+    """Boolean (H, S): whether state s is reached at time t with positive probability from mu.
+
+    Computed with boolean products, so no tiny probability can underflow to a false zero.
+    """
+    H, S = mdp.horizon, mdp.n_states
+    reach = np.zeros((H, S), dtype=bool)
+    reach[0] = mdp.mu > 0
+    states = np.arange(S)
+    for t in range(H - 1):
+        support = mdp.P[t].max(1) > 0  # (S, S): s -> s2 possible under the policy
+        reach[t + 1] = (reach[t].astype(np.int64) @ support.astype(np.int64)) > 0
+    return reach
+
+
+def _on_path(mdp: FiniteMDP, policy: np.ndarray) -> np.ndarray:
+    """The policy with -1 in every (t, s) it never reaches: equal arrays <=> same trajectory law."""
+    return np.where(_reached(mdp, policy), policy, -1)
+
+
+def entropic_front(mdp: FiniteMDP, beta_min: float, beta_max: float, tol: float = 1e-6,
+                   n_grid: int = 64) -> list[FrontPiece]:
+    """The optimal entropic policy as a function of beta on [beta_min, beta_max] (Chapter 6).
+
+    For each beta, :func:`entropic_backward_induction` gives an optimal deterministic Markov policy;
+    as beta varies it changes only at finitely many breakpoints.  This function samples beta on a
+    uniform grid of ``n_grid`` points, then bisects every grid interval whose two ends have
+    different policies until the change is located within ``tol``.
+
+    Two policies are treated as **the same** when they agree at every (t, s) that they reach from
+    ``mu`` with positive probability: they then induce the same law of the trajectory (formula
+    (1.1)), hence the same return law and the same entropic value for *every* beta, and differ only
+    in what they would do in situations that never occur.  Policies that differ on reached states
+    are kept apart, even if their values happen to tie; no numerical tolerance enters the comparison.
+
+    Parameters
+    ----------
+    mdp : FiniteMDP
+    beta_min, beta_max : float
+        Finite ends of the range, ``beta_min < beta_max``.
+    tol : float
+        Each breakpoint is located within ``tol`` (it is the midpoint of an interval of length at
+        most ``tol`` whose ends have different optimal policies).
+    n_grid : int
+        Number of points of the initial grid (at least 2).
+
+    Returns
+    -------
+    list of FrontPiece
+        Ordered, covering [beta_min, beta_max] without gaps: ``pieces[0].beta_low == beta_min``,
+        ``pieces[-1].beta_high == beta_max`` and ``pieces[k].beta_high == pieces[k+1].beta_low``.
+        Consecutive pieces have different policies on reached states.
+
+    Notes
+    -----
+    What is guaranteed: every breakpoint reported is within ``tol / 2`` of a beta where the optimal
+    policy really changes, and the policy of each piece is optimal at every beta where it was
+    sampled (the grid points and bisection points in the piece).  What is *not* guaranteed: if the
+    optimal policy changes and changes back between two consecutive grid points (a piece shorter
+    than the grid step, whose ends carry the same policy), the sampling does not see it.  A finer
+    grid (larger ``n_grid``) lowers that risk; the cost is ``n_grid + (number of breakpoints) *
+    log2(grid step / tol)`` backward inductions.
+    """
+    lo = _check_beta(beta_min, "beta_min")
+    hi = _check_beta(beta_max, "beta_max")
+    if not lo < hi:
+        raise ValueError(f"beta_min must be smaller than beta_max, got [{lo}, {hi}]")
+    tol = float(tol)
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol must be a positive number, got {tol}")
+    n_grid = int(n_grid)
+    if n_grid < 2:
+        raise ValueError(f"n_grid must be at least 2, got {n_grid}")
+
+    samples: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def sample(beta: float) -> np.ndarray:
+        if beta not in samples:
+            policy = np.asarray(entropic_backward_induction(mdp, beta).policy)
+            samples[beta] = (policy, _on_path(mdp, policy))
+        return samples[beta][1]
+
+    grid = np.linspace(lo, hi, n_grid)
+    grid[0], grid[-1] = lo, hi
+    for beta in grid:
+        sample(float(beta))
+    # bisect every interval whose end policies differ, until it is shorter than tol
+    stack = [(float(a), float(b)) for a, b in zip(grid[:-1], grid[1:])]
+    while stack:
+        a, b = stack.pop()
+        key_a, key_b = sample(a), sample(b)
+        if b - a <= tol or np.array_equal(key_a, key_b):
+            continue
+        m = 0.5 * (a + b)
+        if not a < m < b:  # float resolution reached
+            continue
+        key_m = sample(m)
+        if not np.array_equal(key_m, key_a):
+            stack.append((a, m))
+        if not np.array_equal(key_m, key_b):
+            stack.append((m, b))
+
+    betas = sorted(samples)
+    starts = [0] + [i for i in range(1, len(betas))
+                    if not np.array_equal(samples[betas[i - 1]][1], samples[betas[i]][1])]
+    edges = [lo] + [0.5 * (betas[i - 1] + betas[i]) for i in starts[1:]] + [hi]
+    pieces = []
+    for k, i in enumerate(starts):
+        policy = _readonly(samples[betas[i]][0])
+        b_low, b_high = edges[k], edges[k + 1]
+        pieces.append(FrontPiece(beta_low=b_low, beta_high=b_high, policy=policy,
+                                 value_low=entropic_policy_value(mdp, policy, b_low),
+                                 value_high=entropic_policy_value(mdp, policy, b_high)))
+    return pieces
+
+
+# ======================================================================= augmented state
+
+def _sum_scale(mdp: FiniteMDP) -> float:
+    """A bound on |partial sums of rewards|, used to turn SUM_RTOL into an absolute tolerance."""
+    return max(1.0, mdp.horizon * float(np.max(np.abs(mdp.r))))
+
+
+def _reward_sum_grids(mdp: FiniteMDP, atol: float, max_sums: int):
+    """Partial sums of rewards reachable at each time, and where each one leads.
+
+    Returns
+    -------
+    sums : list of H+1 sorted arrays
+        ``sums[t]`` holds every value of :math:`R_0 + ... + R_{t-1}` that a trajectory can produce
+        (``sums[0] = [0]``); values closer than ``atol`` are merged (the smallest one is kept).
+    links : list of H int arrays, shape (S, A, S, n_t)
+        ``links[t][s, a, s2, j]`` is the index in ``sums[t+1]`` of ``sums[t][j] + r_t(s, a, s2)``
+        (0 for impossible or forbidden transitions, which never count).
+    """
+    H = mdp.horizon
+    sums = [np.zeros(1)]
+    links = []
+    for t in range(H):
+        valid = (mdp.P[t] > 0) & mdp.allowed[t][:, :, None]  # (S, A, S)
+        entries = mdp.n_states ** 2 * mdp.n_actions * sums[t].size
+        if entries > 64 * _BLOCK_ENTRIES:
+            raise ValueError(f"the augmented state is too large at time {t}: {sums[t].size} partial sums "
+                             f"of rewards times S^2 A = {mdp.n_states ** 2 * mdp.n_actions} transitions "
+                             f"(round the rewards to a coarser grid)")
+        candidates = mdp.r[t][..., None] + sums[t]  # (S, A, S, n_t)
+        values = candidates[valid]  # (m, n_t)
+        flat = values.ravel()
+        order = np.argsort(flat, kind="stable")
+        ordered = flat[order]
+        # sorted values closer than atol to their predecessor join its group; the smallest
+        # value of a group represents it
+        new_group = np.concatenate(([True], np.diff(ordered) > atol))
+        group = np.cumsum(new_group) - 1
+        reps = ordered[new_group]
+        if reps.size > max_sums:
+            raise ValueError(f"the rewards collected up to time {t + 1} take {reps.size} distinct values, "
+                             f"more than max_sums={max_sums}; the augmented state (s, sum of rewards) "
+                             f"is too large (round the rewards to a grid to make it finite and small)")
+        inverse = np.empty(ordered.size, dtype=np.int64)
+        inverse[order] = group
+        link = np.zeros(candidates.shape, dtype=np.int64)
+        link[valid] = inverse.reshape(values.shape)
+        sums.append(reps)
+        links.append(link)
+    return sums, links
+
+
+def _augmented_backup(mdp: FiniteMDP, t: int, link: np.ndarray, V_next: np.ndarray) -> np.ndarray:
+    """Q_t(s, a, j, ...) = sum_s2 P_t(s2 | s, a) V_{t+1}(s2, link[s, a, s2, j], ...).
+
+    ``V_next`` has shape (S, n_{t+1}, K); the result has shape (S, A, n_t, K), with -inf for
+    forbidden actions.  The candidate axis K is processed in blocks to bound the memory.
+    """
+    S, A = mdp.n_states, mdp.n_actions
+    n_t, K = link.shape[-1], V_next.shape[-1]
+    P = mdp.P[t][..., None, None]  # (S, A, S, 1, 1)
+    s2 = np.arange(S)[None, None, :, None]
+    block = max(1, _BLOCK_ENTRIES // max(1, S * A * S * n_t))
+    Q = np.empty((S, A, n_t, K))
+    for k0 in range(0, K, block):
+        gathered = V_next[s2, link, k0:k0 + block]  # (S, A, S, n_t, b)
+        Q[..., k0:k0 + block] = (P * gathered).sum(axis=2)
+    Q[~mdp.allowed[t]] = -np.inf
+    return Q
+
+
+class RewardSumPolicy(HistoryPolicy):
+    """A history-dependent policy that looks only at (t, current state, sum of rewards so far).
+
+    This is a deterministic Markov policy of the MDP whose state is augmented with the reward
+    collected so far, seen as a history-dependent policy of the original MDP (Definition 1.13).
+
+    Parameters
+    ----------
+    sums : sequence of H sorted arrays
+        ``sums[t]`` (shape (n_t,)) lists the partial sums :math:`R_0 + \\dots + R_{t-1}` that can
+        occur at 0-based time t.
+    actions : sequence of H int arrays, shape (S, n_t)
+        ``actions[t][s, j]`` is the action in state s at time t when the rewards so far sum to
+        ``sums[t][j]``.
+    atol : float
+        Two sums closer than ``atol`` are the same; a history whose sum is farther than ``atol``
+        from every entry of ``sums[t]`` cannot occur, and raises a ValueError.
+    """
+
+    def __init__(self, sums, actions, atol: float):
+        self.sums = tuple(_readonly(np.asarray(x, dtype=np.float64)) for x in sums)
+        self.actions = tuple(_readonly(np.asarray(x, dtype=np.int64)) for x in actions)
+        self.atol = float(atol)
+        if len(self.sums) != len(self.actions):
+            raise ValueError("sums and actions must have one entry per time")
+        for t, (w, a) in enumerate(zip(self.sums, self.actions)):
+            if a.ndim != 2 or a.shape[1] != w.shape[0]:
+                raise ValueError(f"actions[{t}] must have shape (S, {w.shape[0]}), got {a.shape}")
+
+    @property
+    def horizon(self) -> int:
+        """H, the number of decisions."""
+        return len(self.sums)
+
+    def sum_index(self, t: int, w) -> np.ndarray:
+        """Index in ``sums[t]`` of each partial sum in ``w`` (array), within ``atol``."""
+        grid = self.sums[t]
+        w = np.asarray(w, dtype=np.float64)
+        right = np.clip(np.searchsorted(grid, w), 0, grid.size - 1)
+        left = np.clip(right - 1, 0, grid.size - 1)
+        idx = np.where(np.abs(grid[left] - w) <= np.abs(grid[right] - w), left, right)
+        far = np.abs(grid[idx] - w) > self.atol
+        if np.any(far):
+            bad = float(np.ravel(w)[np.argmax(np.ravel(far))])
+            raise ValueError(f"a reward sum of {bad!r} at t={t} cannot occur in this MDP "
+                             f"(was the policy built for another MDP?)")
+        return idx
+
+    def act(self, t, states, actions, rewards, rng=None) -> np.ndarray:
+        """Actions at 0-based time t for n histories: ``states`` (n, t+1), ``rewards`` (n, t)."""
+        if not 0 <= t < self.horizon:
+            raise ValueError(f"t must be in 0..{self.horizon - 1}, got {t}")
+        states = np.asarray(states, dtype=np.int64)
+        rewards = np.asarray(rewards, dtype=np.float64).reshape(states.shape[0], t)
+        w = rewards.sum(axis=1)
+        return self.actions[t][states[:, -1], self.sum_index(t, w)]
+
+
+def _threshold_check(u) -> float:
+    try:
+        value = float(u)
+    except (TypeError, ValueError):
+        raise ValueError(f"the threshold u must be a real number, got {u!r}") from None
+    if not np.isfinite(value):
+        raise ValueError(f"the threshold u must be finite, got {value}")
+    return value
+
+
+@dataclass(frozen=True, eq=False)
+class ThresholdSolution:
+    """Result of :func:`optimize_threshold`.
+
+    Attributes
+    ----------
+    value : float
+        The largest :math:`\\mathbb{P}_\\mu^\\pi(W \\ge u)` over all policies.
+    policy : RewardSumPolicy
+        An optimal policy; it acts on (t, s_t, sum of rewards so far).
+    u : float
+        The threshold.
+    sums : tuple of H+1 arrays
+        ``sums[t]`` (shape (n_t,)): the partial sums of rewards that can occur at time t.
+    V : tuple of H+1 arrays
+        ``V[t]`` (shape (S, n_t)): the best probability of reaching u from state s at time t with
+        ``sums[t][j]`` already collected.
+    """
+
+    value: float
+    policy: RewardSumPolicy
+    u: float
+    sums: tuple
+    V: tuple
+
+
+def optimize_threshold(mdp: FiniteMDP, u: float, max_sums: int = MAX_SUMS) -> ThresholdSolution:
+    """Maximize :math:`\\mathbb{P}(W \\ge u)` over all history-dependent policies (Exercise 1.5).
+
+    The probability of ending above u is the expectation of a function of the final sum, so the
+    state augmented with the reward collected so far, :math:`(s, w)`, carries everything relevant
+    from the past (Remark 1.11 (vi)), and a backward induction on it is exact over all policies:
+
+    .. math:: V_H(s, w) = \\mathbb{1}\\{w \\ge u\\}, \\qquad
+              V_t(s, w) = \\max_a \\sum_{s'} P_t(s' \\mid s, a)\\, V_{t+1}(s', w + r_t(s, a, s')).
+
+    The value is :math:`\\sum_s \\mu(s) V_0(s, 0)`.  The possible partial sums w are enumerated
+    forward in time; they are finitely many, so the method is exact, but their number may grow
+    quickly with H when the rewards take many different values.
+
+    Parameters
+    ----------
+    mdp : FiniteMDP
+    u : float
+        Finite threshold.  A final sum within ``SUM_RTOL`` (relative to the scale of the returns)
+        below u counts as reaching u, so that float rounding in sums such as 0.1 + 0.2 cannot
+        decide the answer.
+    max_sums : int
+        Raise a ValueError when more distinct partial sums than this occur at one time.
+
+    Returns
+    -------
+    ThresholdSolution
+        Ties between actions (values within ``TIE_RTOL``) go to the lowest action index.
+
+    Raises
+    ------
+    ValueError
+        If u is not finite, or the number of partial sums exceeds ``max_sums``.
+    """
+    u = _threshold_check(u)
+    atol = SUM_RTOL * _sum_scale(mdp)
+    sums, links = _reward_sum_grids(mdp, atol, int(max_sums))
+    H = mdp.horizon
+    V = [None] * (H + 1)
+    V[H] = np.broadcast_to((sums[H] >= u - atol).astype(np.float64), (mdp.n_states, sums[H].size))
+    actions = [None] * H
+    for t in range(H - 1, -1, -1):
+        Q = _augmented_backup(mdp, t, links[t], V[t + 1][..., None])[..., 0]  # (S, A, n_t)
+        V[t], actions[t] = _greedy(Q, TIE_RTOL, axis=1)  # probabilities: the scale is 1
+    value = float(mdp.mu @ V[0][:, 0])
+    policy = RewardSumPolicy(sums[:H], actions, atol)
+    return ThresholdSolution(value=value, policy=policy, u=u, sums=tuple(_readonly(w) for w in sums),
+                             V=tuple(_readonly(v) for v in V))
+
+
+# ------------------------------------------------------------------------------------ CVaR
+
+@dataclass(frozen=True, eq=False)
+class CvarSolution:
+    """Result of :func:`optimize_cvar`.
+
+    Attributes
+    ----------
+    value : float
+        The largest :math:`\\mathrm{CVaR}_\\alpha(W)` over all policies.
+    threshold_c : float
+        The maximizing c in :math:`\\max_c [c - \\mathbb{E}(c - W)_+ / \\alpha]`; it is the
+        alpha-quantile (value at risk) of the return of ``policy``.
+    policy : RewardSumPolicy
+        An optimal policy; it acts on (t, s_t, sum of rewards so far).
+    alpha : float
+        The level in (0, 1].
+    candidates : ndarray, shape (K,)
+        The values of c that were tried: every final sum of rewards that can occur.
+    objective : ndarray, shape (K,)
+        ``objective[k] = candidates[k] - min_pi E(candidates[k] - W)_+ / alpha``;
+        ``value = objective.max()``.
+    """
+
+    value: float
+    threshold_c: float
+    policy: RewardSumPolicy
+    alpha: float
+    candidates: np.ndarray
+    objective: np.ndarray
+
+
+def optimize_cvar(mdp: FiniteMDP, alpha: float, max_sums: int = MAX_SUMS) -> CvarSolution:
+    """Maximize the conditional value at risk :math:`\\mathrm{CVaR}_\\alpha(W)` over all policies.
+
+    CVaR is taken on gains, the mean of the worst alpha-fraction of the return (conventions of
+    Chapter 6).  It has the variational form (a concave maximization in c)
+
+    .. math:: \\mathrm{CVaR}_\\alpha(W) = \\max_{c \\in \\mathbb{R}}
+              \\Big[c - \\tfrac1\\alpha \\mathbb{E}(c - W)_+\\Big],
+
+    so that :math:`\\max_\\pi \\mathrm{CVaR}_\\alpha = \\max_c [c - \\frac1\\alpha\\min_\\pi
+    \\mathbb{E}(c - W)_+]`.  For a fixed c the inner problem is the expectation of a function of
+    the final sum, solved exactly by backward induction on the state augmented with the reward
+    collected so far (as in :func:`optimize_threshold`), with terminal value
+    :math:`-(c - w)_+`.  All candidates c are handled at once on an extra array axis.
+
+    Why the final sums are enough as candidates: for a fixed policy, c -> c - E(c - W)_+/alpha is
+    concave and piecewise linear with kinks only at atoms of the law of W, so its maximum is reached
+    at an atom, its alpha-quantile.  Take an optimal policy pi*: its alpha-quantile is a final sum
+    that can occur, hence one of the candidates, and for that candidate the inner maximum is at
+    least CVaR of pi*, the optimum; conversely no candidate can give more than the optimum, since
+    each objective value is attained by a policy whose CVaR is at least as large.
+
+    Parameters
+    ----------
+    mdp : FiniteMDP
+    alpha : float
+        Level in (0, 1]; ``alpha = 1`` gives the mean (and a Markov-optimal value).
+    max_sums : int
+        Raise a ValueError when more distinct partial sums than this occur at one time.
+
+    Returns
+    -------
+    CvarSolution
+        Among equally good candidates, the smallest c is kept; ties between actions go to the
+        lowest action index.
+
+    Notes
+    -----
+    The cost is of order :math:`\\sum_t S^2 A\\, n_t K` where n_t is the number of partial sums at
+    time t and K the number of final sums.
+
+    Raises
+    ------
+    ValueError
+        If alpha is not in (0, 1], or the number of partial sums exceeds ``max_sums``.
+    """
+    try:
+        alpha = float(alpha)
+    except (TypeError, ValueError):
+        raise ValueError(f"alpha must be a number in (0, 1], got {alpha!r}") from None
+    if not (0.0 < alpha <= 1.0):
+        raise ValueError(f"alpha must be in (0, 1], got {alpha}")
+    atol = SUM_RTOL * _sum_scale(mdp)
+    sums, links = _reward_sum_grids(mdp, atol, int(max_sums))
+    H, S = mdp.horizon, mdp.n_states
+    c = sums[H]  # candidates, (K,)
+    V = -np.maximum(c[None, :] - sums[H][:, None], 0.0)  # (n_H, K): -(c_k - w_j)_+
+    V = np.broadcast_to(V, (S,) + V.shape)
+    tables = [None] * H
+    tol = TIE_RTOL * 2.0 * _sum_scale(mdp)  # |c - w| is at most twice the scale of the sums
+    for t in range(H - 1, -1, -1):
+        Q = _augmented_backup(mdp, t, links[t], V)  # (S, A, n_t, K)
+        V, tables[t] = _greedy(Q, tol, axis=1)  # (S, n_t, K) each
+    inner = mdp.mu @ V[:, 0, :]  # (K,): max_pi E[-(c - W)_+]
+    objective = c + inner / alpha
+    k = int(np.argmax(objective))
+    policy = RewardSumPolicy(sums[:H], [tab[..., k] for tab in tables], atol)
+    return CvarSolution(value=float(objective[k]), threshold_c=float(c[k]), policy=policy, alpha=alpha,
+                        candidates=_readonly(c), objective=_readonly(objective))

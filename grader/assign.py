@@ -1,0 +1,249 @@
+"""Write the student version of a session source, and check that it is up to date.
+
+The student notebook ``notebooks/<name>.ipynb`` is a pure function of the source
+``solutions/<name>.ipynb``:
+
+- every solution block is replaced by its placeholder (``grader.authoring.solution_blocks``);
+- hidden cells are removed, and so are all outputs and execution counts;
+- right after the title cell comes a *setup cell* (metadata ``grader = {"setup": true}``)
+  that builds the self-check from the public specs, and after each question cell a
+  one-line cell ``check("<id>")`` (metadata ``grader = {"check": "<id>"}``);
+- cell ids are stable: ``<id>`` for a question cell, ``<id>-check`` for its check cell,
+  ``self-check-setup`` for the setup cell, the source's own id for other cells;
+- the kernelspec is ``python3`` and the notebook metadata holds nothing else that changes.
+
+The text is serialized by nbformat (sorted keys) with a trailing newline, so that
+regenerating gives byte-identical output and ``check`` can compare bytes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import os
+import pprint
+import re
+import sys
+import tempfile
+import textwrap
+from pathlib import Path
+
+import nbformat
+from nbformat import v4
+
+from grader.authoring import Session, mask_magics, grader_metadata, load_session, solution_blocks
+
+SETUP_CELL_ID = "self-check-setup"
+KEPT_CELL_METADATA = ("tags", "slideshow", "jupyter", "editable", "deletable")
+KERNELSPEC = {"name": "python3", "display_name": "Python 3", "language": "python"}
+_CELL_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
+_SETUP_TEMPLATE = '''\
+# Self-check: run this cell first. Then check("q1") runs the public checks of question q1.
+# It only knows the public specs below: it cannot tell you your grade.
+try:
+    from grader.selfcheck import make_checker
+except ImportError:  # the course kit is not installed: no self-check
+    def make_checker(specs, namespace):
+        return lambda qid: print("The self-check needs the course kit: pip install -e .") or False
+check = make_checker(
+{specs},
+    globals(),
+)'''
+
+
+def public_specs(session: Session) -> list[dict]:
+    """The per-question data the student's self-check receives (nothing secret).
+
+    Returns
+    -------
+    list of dict
+        One ``{"id", "kind", "name", "points", "tolerance", "public"}`` per question.
+    """
+    return [
+        {"id": q.id, "kind": q.kind, "name": q.name, "points": q.points,
+         "tolerance": dict(q.tolerance), "public": dict(q.public)}
+        for q in session.questions
+    ]
+
+
+def setup_source(session: Session) -> str:
+    """Source of the setup cell that defines ``check`` in the student's notebook."""
+    specs = pprint.pformat(public_specs(session), width=84, sort_dicts=True)
+    return _SETUP_TEMPLATE.format(specs=textwrap.indent(specs, "    "))
+
+
+def student_source(source: str, value_name: str | None = None) -> str:
+    """Replace every solution block of a code cell's source by its placeholder.
+
+    Raises
+    ------
+    ValueError
+        If the markers are malformed, or the student version does not parse.
+    """
+    lines = source.split("\n")
+    for block in reversed(solution_blocks(source, value_name)):
+        lines[block.begin: block.end + 1] = list(block.placeholder)
+    try:
+        compile(mask_magics(lines), "<student cell>", "exec")
+    except SyntaxError as exc:
+        raise ValueError(f"the student version does not parse (line {exc.lineno}: {exc.msg})") from None
+    return "\n".join(lines)
+
+
+def _kept_metadata(cell) -> dict:
+    return {k: copy.deepcopy(v) for k, v in cell.get("metadata", {}).items() if k in KEPT_CELL_METADATA}
+
+
+def student_notebook(session: Session):
+    """Build the student notebook of ``session`` (a new ``NotebookNode``; the source is untouched)."""
+    questions = {q.id: q for q in session.questions}
+    reserved = {SETUP_CELL_ID} | set(questions) | {f"{qid}-check" for qid in questions}
+    used = set(reserved)
+    cells = []
+    for index, cell in enumerate(session.notebook.cells):
+        meta = grader_metadata(cell)
+        if "hidden_for" in meta:
+            continue
+        question = questions.get(meta.get("id")) if meta else None
+        metadata = _kept_metadata(cell)
+        if cell.cell_type != "code":
+            cell_id = cell.get("id")
+            if not (isinstance(cell_id, str) and _CELL_ID.fullmatch(cell_id) and cell_id not in used):
+                cell_id = f"cell-{index}"
+            used.add(cell_id)
+            new = copy.deepcopy(cell)
+            new["id"], new["metadata"] = cell_id, metadata
+            cells.append(new)
+        elif question is None:
+            cell_id = cell.get("id")
+            if not (isinstance(cell_id, str) and _CELL_ID.fullmatch(cell_id) and cell_id not in used):
+                cell_id = f"cell-{index}"
+            used.add(cell_id)
+            try:
+                source = student_source(cell.source)
+            except ValueError as exc:
+                raise ValueError(f"cell {index}: {exc}") from None
+            cells.append(v4.new_code_cell(source, id=cell_id, metadata=metadata))
+        else:
+            value_name = question.name if question.kind == "value" else None
+            try:
+                source = student_source(cell.source, value_name)
+            except ValueError as exc:
+                raise ValueError(f"cell {index} (question {question.id}): {exc}") from None
+            metadata["grader"] = {"id": question.id, "kind": question.kind,
+                                  "name": question.name, "points": question.points}
+            metadata["deletable"] = False
+            cells.append(v4.new_code_cell(source, id=question.id, metadata=metadata))
+            cells.append(v4.new_code_cell(f'check("{question.id}")', id=f"{question.id}-check",
+                                          metadata={"grader": {"check": question.id}}))
+    setup = v4.new_code_cell(setup_source(session), id=SETUP_CELL_ID,
+                             metadata={"grader": {"setup": True}, "deletable": False})
+    at = 1 if cells and cells[0].cell_type == "markdown" else 0
+    cells.insert(at, setup)
+    nb = v4.new_notebook(cells=cells, metadata={
+        "course": {"session": session.session_id, "name": session.name},
+        "kernelspec": dict(KERNELSPEC),
+        "language_info": {"name": "python"},
+    })
+    nb.nbformat, nb.nbformat_minor = 4, 5
+    nbformat.validate(nb)
+    return nb
+
+
+def render(session: Session) -> str:
+    """The exact text of the student notebook (nbformat JSON plus a trailing newline)."""
+    text = nbformat.writes(student_notebook(session), version=4)
+    return text if text.endswith("\n") else text + "\n"
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(text.encode("utf-8"))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    return a.resolve() == b.resolve()
+
+
+def assign(source_path: str | Path, out_path: str | Path) -> Path:
+    """Write the student notebook of the source at ``source_path`` to ``out_path``.
+
+    Returns
+    -------
+    pathlib.Path
+        ``out_path``.
+
+    Raises
+    ------
+    ValueError
+        If the source is malformed, or ``out_path`` is the source itself.
+    """
+    source_path, out_path = Path(source_path), Path(out_path)
+    if out_path.exists() and _same_file(source_path, out_path):
+        raise ValueError(f"refusing to overwrite the source {source_path} with its student version")
+    _write_atomically(out_path, render(load_session(source_path)))
+    return out_path
+
+
+def check(source_path: str | Path, out_path: str | Path) -> bool:
+    """True when ``out_path`` holds exactly the student notebook generated from ``source_path``."""
+    expected = render(load_session(source_path)).encode("utf-8")
+    try:
+        return Path(out_path).read_bytes() == expected
+    except OSError:
+        return False
+
+
+def default_out_path(source_path: str | Path) -> Path:
+    """``notebooks/<name>.ipynb`` next to the folder holding the source."""
+    source_path = Path(source_path)
+    return source_path.parent.parent / "notebooks" / source_path.name
+
+
+def main_assign(argv: list[str] | None = None) -> int:
+    """The ``assign`` command: ``python -m grader assign SOURCE [--check] [--out PATH]``.
+
+    Returns
+    -------
+    int
+        0 on success (or up to date with ``--check``), 1 when ``--check`` finds the student
+        notebook out of date, 2 for usage errors or a malformed source.
+    """
+    parser = argparse.ArgumentParser(
+        prog="python -m grader assign",
+        description="Write the student notebook of a session source (solutions replaced by "
+                    "placeholders, hidden cells removed, outputs cleared).",
+    )
+    parser.add_argument("source", type=Path, help="the session source, e.g. solutions/bakery.ipynb")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="where to write (default: notebooks/<name>.ipynb next to solutions/)")
+    parser.add_argument("--check", action="store_true",
+                        help="write nothing; exit 1 if the student notebook is out of date")
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        return 0 if exc.code == 0 else 2
+    out = args.out if args.out is not None else default_out_path(args.source)
+    try:
+        if args.check:
+            if check(args.source, out):
+                print(f"{out} is up to date with {args.source}")
+                return 0
+            state = "is out of date with" if out.exists() else "is missing for"
+            print(f"{out} {state} {args.source}: run `python -m grader assign {args.source}`"
+                  + ("" if args.out is None else f" --out {out}"), file=sys.stderr)
+            return 1
+        assign(args.source, out)
+    except (ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {out}")
+    return 0

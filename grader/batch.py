@@ -1,0 +1,326 @@
+"""Grade a folder of submissions: in parallel, resumably, one result file per student.
+
+For each submission the pipeline is: read it (:mod:`grader.intake`), execute it in a fresh
+jailed kernel with the extraction cell appended (:func:`grader.run.execute`), parse the
+answers (:func:`grader.extract.parse_answers`) and score each question against the
+reference answers (:func:`grader.compare.score`). Parsing and scoring happen in the
+grader's process, never in the kernel.
+
+The reference answers come from the solution notebook run through the very same path. They
+are cached under ``cache_dir`` (by default ``.grader-cache/`` next to the ``solutions/``
+folder, which no jailed kernel can see), keyed by the hash of the source, of the grader's
+extraction code and of the run settings.
+
+Resuming: ``OUT/results/<student>.json`` is written atomically (temporary file, then
+``os.replace``) as soon as a submission is graded. It records a *job key*: the hash of the
+submission's bytes, of the reference key and of the settings. A rerun skips every submission
+whose result has the current key (unless ``force``), so a batch killed at any moment and
+rerun ends with the same results, hence the same ``grades.csv``.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as futures
+import dataclasses
+import hashlib
+import json
+import multiprocessing
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from grader import intake, report
+from grader import sandbox as jail_module
+
+#: Version of the result-file layout (part of every job key).
+RESULT_SCHEMA = 1
+
+
+class GradingError(RuntimeError):
+    """The grader itself cannot go on (e.g. the solution notebook does not answer)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """How every submission of a batch is run.
+
+    Attributes
+    ----------
+    cell_timeout : float
+        Seconds per cell.
+    wall_timeout : float or None
+        Seconds per notebook (default of :func:`grader.run.execute` when None).
+    limits : grader.sandbox.Limits
+        Resource limits of each kernel.
+    isolation : str
+        Resolved isolation level, ``"bwrap"`` or ``"none"``.
+    max_bytes : int
+        Size cap of a submission file.
+    """
+
+    cell_timeout: float = 60
+    wall_timeout: float | None = None
+    limits: jail_module.Limits = jail_module.Limits()
+    isolation: str = "bwrap"
+    max_bytes: int = intake.MAX_BYTES
+
+    def fingerprint(self) -> str:
+        """Hash of everything here that can change a grade."""
+        data = json.dumps([self.cell_timeout, self.wall_timeout, dataclasses.asdict(self.limits),
+                           self.isolation, self.max_bytes], sort_keys=True)
+        return hashlib.sha256(data.encode()).hexdigest()
+
+
+def _digest(*parts) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
+
+
+def write_json_atomically(path: Path, data) -> None:
+    """Write ``data`` as JSON to ``path`` atomically (see :func:`grader.report.write_atomically`)."""
+    report.write_atomically(path, json.dumps(data, indent=1, sort_keys=True, ensure_ascii=False))
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+# --------------------------------------------------------------------------- one run
+
+def _run_and_parse(nb, session, settings: Settings):
+    """Execute ``nb`` with the extraction cell; return (RunResult, answers)."""
+    from grader import extract, run
+
+    workdir = tempfile.mkdtemp(prefix="grader-work-")
+    try:
+        result = run.execute(nb, workdir, session=session, cell_timeout=settings.cell_timeout,
+                             wall_timeout=settings.wall_timeout, limits=settings.limits,
+                             sandbox=settings.isolation)
+    finally:
+        shutil.rmtree(workdir, ignore_errors=True)
+    answers = extract.parse_answers(result.answers_text, result.nonce, session)
+    return result, answers
+
+
+def default_cache_dir(session) -> Path:
+    """``.grader-cache/`` next to the folder holding the session source."""
+    if session.path is None:
+        raise ValueError("the session was not read from a file: give cache_dir explicitly")
+    return Path(session.path).resolve().parent.parent / ".grader-cache"
+
+
+def reference_answers(session, settings: Settings, cache_dir=None) -> tuple[dict, str]:
+    """The reference answers of ``session`` and their key, computed once and cached.
+
+    Raises
+    ------
+    GradingError
+        If the solution notebook leaves a question unanswered, or fails to score full
+        marks against itself.
+    """
+    from grader import compare, extract
+
+    key = _digest(RESULT_SCHEMA, session.source_hash, extract.extraction_fingerprint(),
+                  settings.fingerprint())
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir(session)
+    path = cache / f"reference-{session.session_id}-{key[:24]}.json"
+    cached = _read_json(path)
+    if isinstance(cached, dict) and cached.get("key") == key:
+        return cached["answers"], key
+    result, answers = _run_and_parse(session.notebook, session, settings)
+    broken = [f"{qid} ({a.get('message', '')})" for qid, a in answers.items()
+              if a.get("type") in ("missing", "error")]
+    if broken:
+        detail = f" (run: {result.status}, {result.message})" if result.status != "ok" else ""
+        raise GradingError(f"the solution notebook of {session.session_id} does not answer "
+                           f"{'; '.join(broken)}{detail}")
+    for question in session.questions:
+        points, message = compare.score(question, answers[question.id], answers[question.id])
+        if points != question.points:
+            raise GradingError(f"the solution of {question.id} does not match itself ({message})")
+    cache.mkdir(parents=True, exist_ok=True)
+    write_json_atomically(path, {"key": key, "session": session.session_id, "answers": answers})
+    return answers, key
+
+
+def _blank_questions(session, message: str) -> dict:
+    return {q.id: {"points": 0.0, "max": q.points, "message": message} for q in session.questions}
+
+
+def _result(session, student, job_key, status, message, isolation, questions, seconds=0.0):
+    return {"schema": RESULT_SCHEMA, "student": student, "session": session.session_id,
+            "job_key": job_key, "status": status, "message": message, "isolation": isolation,
+            "questions": questions,
+            "total": round(sum(q["points"] for q in questions.values()), 6),
+            "max": session.max_points, "seconds": round(seconds, 3)}
+
+
+def grade_one(task) -> dict:
+    """Grade one readable submission and write its result file (runs in a worker).
+
+    ``task`` is ``(student, key, nb, note, job_key, session, reference, settings, results_dir)``.
+    """
+    from grader import compare
+
+    student, key, nb, note, job_key, session, reference, settings, results_dir = task
+    try:
+        result, answers = _run_and_parse(nb, session, settings)
+        questions = {}
+        for question in session.questions:
+            points, message = compare.score(question, answers[question.id], reference[question.id])
+            questions[question.id] = {"points": float(points), "max": question.points,
+                                      "message": message}
+        message = "; ".join(filter(None, [note, result.message]))
+        row = _result(session, student, job_key, result.status, message, result.isolation,
+                      questions, result.seconds)
+    except Exception as exc:  # one submission must never stop the batch
+        row = _result(session, student, job_key, "error",
+                      f"the grader failed on this submission ({type(exc).__name__})",
+                      settings.isolation, _blank_questions(session, "not graded"))
+    write_json_atomically(Path(results_dir) / f"{key}.json", row)
+    return row
+
+
+def _worker_setup() -> None:
+    """Tie each worker to the batch: if the batch dies, so do the worker and its kernels."""
+    import ctypes
+    import signal
+    import warnings
+
+    warnings.simplefilter("ignore", RuntimeWarning)  # the batch already warned, once
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() == 1:
+        os._exit(1)
+
+
+def _graded(tasks: list, jobs: int):
+    """Yield each task's result as it finishes, in this process or in ``jobs`` workers."""
+    if jobs <= 1 or len(tasks) <= 1:
+        for task in tasks:
+            yield grade_one(task)
+        return
+    context = multiprocessing.get_context("spawn")
+    pending = list(tasks)
+    suspects: dict[str, int] = {}
+    while pending:
+        with futures.ProcessPoolExecutor(max_workers=min(jobs, len(pending)), mp_context=context,
+                                         initializer=_worker_setup) as pool:
+            running = {pool.submit(grade_one, task): task for task in pending}
+            pending = []
+            for future in futures.as_completed(running):
+                task = running[future]
+                try:
+                    yield future.result()
+                except futures.process.BrokenProcessPool:
+                    suspects[task[1]] = suspects.get(task[1], 0) + 1
+                    if suspects[task[1]] >= 2:
+                        yield _worker_died(task)
+                    else:
+                        pending.append(task)
+
+
+def _worker_died(task) -> dict:
+    student, key, _, _, job_key, session, _, settings, results_dir = task
+    row = _result(session, student, job_key, "killed",
+                  "the grader's worker process died while grading this submission",
+                  settings.isolation, _blank_questions(session, "not graded"))
+    write_json_atomically(Path(results_dir) / f"{key}.json", row)
+    return row
+
+
+# --------------------------------------------------------------------------- the batch
+
+def grade_folder(session, submissions, out, *, jobs: int | None = None,
+                 cell_timeout: float = 60, wall_timeout: float | None = None,
+                 limits: jail_module.Limits | None = None, sandbox: str = "auto",
+                 force: bool = False, cache_dir=None, progress: bool = True,
+                 max_bytes: int = intake.MAX_BYTES) -> list[dict]:
+    """Grade every submission of ``submissions`` for ``session`` into ``out``.
+
+    Parameters
+    ----------
+    session : grader.authoring.Session
+        The session (its source notebook gives the reference answers).
+    submissions : path-like
+        Folder of ``<student>.ipynb`` files or ``<student>/<any>.ipynb`` folders.
+    out : path-like
+        Output folder: ``results/``, ``grades.csv``, ``feedback/``, ``summary.html``.
+    jobs : int, optional
+        Submissions graded at once (default: the number of cores).
+    cell_timeout, wall_timeout : float
+        Seconds per cell and per notebook (see :func:`grader.run.execute`).
+    limits : grader.sandbox.Limits, optional
+        Resource limits of each kernel.
+    sandbox : {"auto", "bwrap", "none"}
+        Isolation level, resolved once for the batch.
+    force : bool
+        Regrade every submission, even those whose result is up to date.
+    cache_dir : path-like, optional
+        Where reference answers are cached (default :func:`default_cache_dir`).
+    progress : bool
+        Show a tqdm progress bar.
+    max_bytes : int
+        Size cap of a submission file.
+
+    Returns
+    -------
+    list of dict
+        The result of every submission, sorted by student.
+
+    Raises
+    ------
+    GradingError
+        When the reference answers cannot be computed.
+    ValueError
+        For a missing submissions folder or bad settings.
+    """
+    from tqdm import tqdm
+
+    if jobs is None:
+        jobs = os.cpu_count() or 1
+    if jobs < 1:
+        raise ValueError(f"jobs must be at least 1, got {jobs}")
+    found = intake.find_submissions(submissions)
+    level = jail_module.resolve_level(sandbox)
+    settings = Settings(cell_timeout, wall_timeout, limits or jail_module.Limits(), level, max_bytes)
+    out = Path(out)
+    results_dir = out / "results"
+    results_dir.mkdir(parents=True, exist_ok=True)
+    for stale in results_dir.glob(".*.tmp"):
+        stale.unlink(missing_ok=True)
+    reference, reference_key = reference_answers(session, settings, cache_dir)
+    rows: dict[str, dict] = {}
+    tasks = []
+    for entry in found:
+        path = results_dir / f"{entry.key}.json"
+        if entry.problem:
+            read = intake.Intake(None, entry.problem)
+        else:
+            read = intake.read_submission(entry.path, session, max_bytes=max_bytes)
+        job_key = _digest(RESULT_SCHEMA, read.digest, read.error, reference_key, settings.fingerprint())
+        previous = _read_json(path)
+        if not force and isinstance(previous, dict) and previous.get("job_key") == job_key:
+            rows[entry.student] = previous
+        elif read.error:
+            row = _result(session, entry.student, job_key, "invalid", read.error, level,
+                          _blank_questions(session, "not graded"))
+            write_json_atomically(path, row)
+            rows[entry.student] = row
+        else:
+            tasks.append((entry.student, entry.key, read.nb, read.note, job_key, session,
+                          reference, settings, str(results_dir)))
+    with tqdm(total=len(found), initial=len(found) - len(tasks), unit="notebook",
+              desc=f"grading {session.session_id}", disable=not progress) as bar:
+        for row in _graded(tasks, jobs):
+            rows[row["student"]] = row
+            bar.update(1)
+    ordered = [rows[s.student] for s in found]
+    report.write_reports(session, ordered, out)
+    return ordered

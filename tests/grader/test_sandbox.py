@@ -1,0 +1,223 @@
+"""The kernel's jail: what a jailed process can see, write, reach and leave behind.
+
+Most checks run a short Python program through the jail's own launcher (the very command
+that starts a kernel, with ``--probe`` instead of ipykernel), so they cost a fraction of a
+second each. The survivor test starts real kernels.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import nbformat
+import pytest
+
+from grader import run, sandbox
+
+REPO = Path(__file__).resolve().parents[2]
+FIXTURE = REPO / "tests" / "fixtures" / "session"
+needs_bwrap = pytest.mark.skipif(not sandbox.bwrap_usable(), reason="bubblewrap is unusable here")
+
+
+def probe(level: str, workdir: Path, code: str, limits=sandbox.Limits()) -> dict:
+    """Run ``code`` through the jail's launcher; it must print one JSON line, returned."""
+    with sandbox.Jail(level, workdir, limits) as jail:
+        argv = jail.wrap(jail.launcher_argv() + ["--probe", "-c", code])
+        done = subprocess.run(argv, capture_output=True, text=True, timeout=60,
+                              **jail.popen_options())
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_limits_reject_nonsense():
+    with pytest.raises(ValueError, match="address_space"):
+        sandbox.Limits(address_space=0)
+    with pytest.raises(ValueError, match="processes"):
+        sandbox.Limits(processes=2.5)
+
+
+def test_unknown_levels_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="sandbox"):
+        sandbox.resolve_level("docker")
+    with pytest.raises(ValueError, match="isolation level"):
+        sandbox.Jail("chroot", tmp_path, sandbox.Limits())
+
+
+def test_level_none_warns_loudly():
+    with pytest.warns(RuntimeWarning, match="SANDBOX DISABLED"):
+        assert sandbox.resolve_level("none") == "none"
+
+
+def test_auto_is_bwrap_when_usable():
+    expected = "bwrap" if sandbox.bwrap_usable() else "none"
+    if expected == "none":
+        with pytest.warns(RuntimeWarning):
+            assert sandbox.resolve_level("auto") == "none"
+    else:
+        assert sandbox.resolve_level("auto") == "bwrap"
+
+
+@needs_bwrap
+def test_bwrap_command_exposes_packages_not_the_repository(tmp_path):
+    with sandbox.Jail("bwrap", tmp_path, sandbox.Limits()) as jail:
+        argv = jail.wrap(["true"])
+    for flag in ("--unshare-net", "--unshare-ipc", "--unshare-uts", "--unshare-pid",
+                 "--die-with-parent", "--new-session", "--clearenv"):
+        assert flag in argv
+    destinations = [argv[i + 2] for i, a in enumerate(argv) if a in ("--bind", "--ro-bind")]
+    assert f"{sandbox.KIT_DIR}/course" in destinations
+    assert f"{sandbox.KIT_DIR}/grader" in destinations
+    writable = [argv[i + 2] for i, a in enumerate(argv) if a == "--bind"]
+    assert writable == [jail.path]
+    sources = [argv[i + 1] for i, a in enumerate(argv) if a in ("--bind", "--ro-bind")]
+    assert str(REPO) not in sources and str(REPO / "solutions") not in sources
+
+
+@needs_bwrap
+def test_jail_hides_the_host_and_limits_resources(tmp_path):
+    secret = FIXTURE / "solutions" / "fixture.ipynb"
+    code = f"""
+import json, os, resource, socket
+facts = {{}}
+facts["secret"] = os.path.exists({str(secret)!r})
+facts["repo"] = os.path.exists({str(REPO)!r})
+facts["home"] = os.path.expanduser("~")
+facts["root_home_listing"] = os.path.isdir("/root") and sorted(os.listdir("/root"))
+facts["uid"] = os.getuid()
+import course, grader
+facts["course"] = course.__file__
+facts["pids"] = len([p for p in os.listdir("/proc") if p.isdigit()])
+facts["limits"] = {{n: resource.getrlimit(getattr(resource, "RLIMIT_" + n))[0]
+                   for n in ("AS", "CPU", "FSIZE", "NOFILE", "CORE", "NPROC")}}
+def writable(path):
+    try:
+        with open(path, "w") as f:
+            f.write("x")
+        return True
+    except OSError:
+        return False
+facts["write_work"] = writable("here.txt")
+facts["write_tmp"] = writable("/tmp/t.txt")
+facts["write_home"] = writable(os.path.expanduser("~/h.txt"))
+facts["write_usr"] = writable("/usr/evil.txt")
+facts["write_python"] = writable(os.path.join(os.path.dirname(os.__file__), "evil.py"))
+s = socket.socket()
+s.settimeout(2)
+try:
+    s.connect(("1.1.1.1", 80))
+    facts["internet"] = True
+except OSError:
+    facts["internet"] = False
+facts["hostname"] = socket.gethostname()
+print(json.dumps(facts))
+"""
+    limits = sandbox.Limits(address_space=3 * 2**30, cpu_seconds=77, processes=50,
+                            file_size=5 * 2**20, open_files=300)
+    facts = probe("bwrap", tmp_path, code, limits)
+    assert facts["secret"] is False and facts["repo"] is False
+    assert facts["home"] == sandbox.JAIL_HOME
+    assert facts["course"].startswith(sandbox.KIT_DIR + "/course/")
+    assert facts["pids"] <= 3  # the jail's init, the probe, perhaps bubblewrap's monitor
+    if sandbox.running_as_root():
+        assert facts["uid"] == sandbox.JAIL_UID
+    got = facts["limits"]
+    assert got["AS"] == limits.address_space and got["CPU"] == limits.cpu_seconds
+    assert got["FSIZE"] == limits.file_size and got["NOFILE"] == limits.open_files
+    assert got["CORE"] == 0 and limits.processes <= got["NPROC"] <= limits.processes + 5
+    assert facts["write_work"] and facts["write_tmp"] and facts["write_home"]
+    assert not facts["write_usr"] and not facts["write_python"]
+    assert (tmp_path / "here.txt").read_text() == "x"
+    assert facts["internet"] is False and facts["hostname"] == "grader"
+
+
+def test_level_none_still_applies_limits(tmp_path):
+    code = ("import json, resource\n"
+            "print(json.dumps([resource.getrlimit(resource.RLIMIT_AS)[0],"
+            " resource.getrlimit(resource.RLIMIT_CORE)[0]]))")
+    assert probe("none", tmp_path, code, sandbox.Limits(address_space=3 * 2**30)) == [3 * 2**30, 0]
+
+
+@needs_bwrap
+def test_loopback_of_the_host_is_unreachable(tmp_path):
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    server.settimeout(0.5)
+    port = server.getsockname()[1]
+    code = ("import json, socket\ns = socket.socket()\ns.settimeout(2)\n"
+            f"try:\n    s.connect(('127.0.0.1', {port}))\n    ok = True\n"
+            "except OSError:\n    ok = False\nprint(json.dumps(ok))")
+    try:
+        assert probe("bwrap", tmp_path, code) is False
+        with pytest.raises(socket.timeout):
+            server.accept()
+        # The same program reaches the server without the jail: the check can fail.
+        assert probe("none", tmp_path, code) is True
+    finally:
+        server.close()
+
+
+def _survivors(marker: str) -> list[int]:
+    found = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                if marker.encode() in Path(f"/proc/{entry}/cmdline").read_bytes():
+                    found.append(int(entry))
+            except OSError:
+                pass
+    return found
+
+
+ESCAPE = """
+import os, subprocess
+# Leave the kernel's session twice over, ignoring SIGTERM and SIGHUP: a daemon.
+if os.fork() == 0:
+    os.setsid()
+    if os.fork() == 0:
+        os.execv("/bin/sh", ["sh", "-c", "trap '' TERM HUP; exec sleep {marker}"])
+    os._exit(0)
+subprocess.Popen(["sleep", "{marker}"], start_new_session=True)
+print("started")
+"""
+
+
+@pytest.mark.parametrize("level", [pytest.param("bwrap", marks=needs_bwrap), "none"])
+def test_no_process_outlives_its_kernel(tmp_path, level):
+    marker = f"{4000 + os.getpid() % 1000}.{len(level)}25"
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(ESCAPE.format(marker=marker))])
+    with pytest.warns(RuntimeWarning) if level == "none" else _nothing():
+        result = run.execute(nb, tmp_path, cell_timeout=20, sandbox=level)
+    assert result.status == "ok", result.message
+    assert "started" in result.nb.cells[0].outputs[0]["text"]
+    deadline = time.monotonic() + 5
+    while _survivors(marker) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _survivors(marker) == []
+
+
+class _nothing:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def test_kill_tagged_finds_processes_by_token(tmp_path):
+    token = "t" * 32
+    env = dict(os.environ, **{sandbox.TOKEN_VARIABLE: token})
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"], env=env)
+    try:
+        time.sleep(0.2)
+        assert sandbox.kill_tagged(token) >= 1
+        assert child.wait(timeout=5) == -9
+    finally:
+        if child.poll() is None:
+            child.kill()

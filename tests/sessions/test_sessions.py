@@ -1,0 +1,126 @@
+"""Every session notebook: runs headless, is in sync with its source, grades as it should.
+
+For each ``solutions/<name>.ipynb``:
+- the solution and the generated student notebook execute top to bottom with no error
+  (nbclient, a timeout per cell, well under a minute);
+- ``python -m grader assign --check`` finds the committed student notebook up to date;
+- grading the solution gives full marks, grading the untouched student notebook gives 0;
+- the interactive figures' callbacks, driven headlessly, change the figures' data.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import matplotlib
+import nbformat
+import numpy as np
+import pytest
+from nbclient import NotebookClient
+
+ROOT = Path(__file__).resolve().parents[2]
+SOURCES = sorted((ROOT / "solutions").glob("*.ipynb"))
+IDS = [p.stem for p in SOURCES]
+CELL_TIMEOUT = 120
+NOTEBOOK_BUDGET = 60.0
+
+pytestmark = pytest.mark.skipif(not SOURCES, reason="no session notebook in solutions/ yet")
+
+
+def execute(path: Path) -> float:
+    nb = nbformat.read(path, as_version=4)
+    client = NotebookClient(nb, timeout=CELL_TIMEOUT, kernel_name="python3",
+                            resources={"metadata": {"path": str(ROOT / "notebooks")}})
+    start = time.perf_counter()
+    client.execute()  # raises CellExecutionError on the first error
+    return time.perf_counter() - start
+
+
+@pytest.mark.parametrize("source", SOURCES, ids=IDS)
+def test_solution_runs_headless(source):
+    assert execute(source) < NOTEBOOK_BUDGET
+
+
+@pytest.mark.parametrize("source", SOURCES, ids=IDS)
+def test_student_version_runs_headless(source):
+    assert execute(ROOT / "notebooks" / source.name) < NOTEBOOK_BUDGET
+
+
+@pytest.mark.parametrize("source", SOURCES, ids=IDS)
+def test_student_notebook_is_up_to_date(source):
+    done = subprocess.run([sys.executable, "-m", "grader", "assign", str(source), "--check"],
+                          cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
+@pytest.mark.parametrize("source", SOURCES, ids=IDS)
+def test_solution_full_marks_student_zero(source, tmp_path):
+    session = nbformat.read(source, as_version=4).metadata["course"]["session"]
+    submissions = tmp_path / "submissions"
+    submissions.mkdir()
+    shutil.copy(source, submissions / "solution.ipynb")
+    shutil.copy(ROOT / "notebooks" / source.name, submissions / "untouched.ipynb")
+    out = tmp_path / "out"
+    done = subprocess.run([sys.executable, "-m", "grader", "grade", session, str(submissions),
+                           "--out", str(out), "--jobs", "2"], cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+    rows = {row["student"]: row for row in csv.DictReader(open(out / "grades.csv", encoding="utf-8"))}
+    assert float(rows["solution"]["total"]) == float(rows["solution"]["max"]) > 0, rows["solution"]
+    assert float(rows["untouched"]["total"]) == 0.0, rows["untouched"]
+
+
+def _namespace_of(source: Path) -> dict:
+    matplotlib.use("Agg")
+    nb = nbformat.read(source, as_version=4)
+    namespace: dict = {"__name__": "__main__"}
+    cwd = os.getcwd()
+    os.chdir(ROOT / "notebooks")
+    try:
+        for cell in nb.cells:
+            if cell.cell_type == "code":
+                exec(compile(cell.source, source.name, "exec"), namespace)
+    finally:
+        os.chdir(cwd)
+    return namespace
+
+
+def _artist_data(figure) -> list:
+    """Every array-like datum of a figure's artists, to see whether an update changed any."""
+    data = []
+    for artist in figure.fig.findobj():
+        for getter in ("get_paths", "get_offsets", "get_xydata", "get_array", "get_text", "get_height"):
+            fn = getattr(artist, getter, None)
+            if fn is None:
+                continue
+            try:
+                value = fn()
+            except Exception:
+                continue
+            if getter == "get_paths":
+                value = [p.vertices.copy() for p in value]
+            data.append(repr(np.asarray(value, dtype=object) if not isinstance(value, str) else value))
+    return data
+
+
+@pytest.mark.parametrize("source", SOURCES, ids=IDS)
+def test_widget_callbacks_change_the_figure(source):
+    from course.widgets import Interactive
+
+    namespace = _namespace_of(source)
+    interactives = [v for v in namespace.values() if isinstance(v, Interactive)]
+    assert interactives, f"{source.name} has no interactive figure"
+    for ui in interactives:
+        for name, widget in ui.sliders.items():
+            before = _artist_data(ui.figure)
+            image_before = getattr(ui.view, "value", None)
+            start = widget.value
+            widget.value = widget.max if widget.value != widget.max else widget.min
+            assert _artist_data(ui.figure) != before or getattr(ui.view, "value", None) != image_before, \
+                f"moving slider {name!r} changed nothing in the figure"
+            widget.value = start

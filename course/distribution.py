@@ -123,6 +123,15 @@ def _as_generator(rng) -> np.random.Generator:
     raise ValueError(f"rng must be a numpy.random.Generator or an integer seed, got {rng!r}")
 
 
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    """Inner product of two vectors of shape (n,).
+
+    ``einsum`` runs in the calling thread; a multithreaded BLAS ``dot`` can be many times
+    slower for vectors of 1e4 to 1e6 entries when the cores are busy.
+    """
+    return float(np.einsum("i,i->", a, b))
+
+
 def _scalar_or_array(values: np.ndarray, like: np.ndarray):
     return float(values) if like.ndim == 0 else values
 
@@ -202,6 +211,27 @@ def _sorted_outer_sum(a: np.ndarray, pa: np.ndarray, b: np.ndarray, pb: np.ndarr
     del order
     atoms.sort()
     return atoms, probs
+
+
+def _integer_convolution(a: np.ndarray, pa: np.ndarray, b: np.ndarray, pb: np.ndarray):
+    """Law of the sum when all atoms are integers, by accumulating on the integer range.
+
+    Integer-valued returns are common (integer rewards); then no sort is needed: the
+    probability of each sum is accumulated with ``bincount``, in O(nm + range).  Returns
+    None when the atoms are not all integers, when the range of the sum is much wider
+    than the number of pairs, or when the sums are so large (>= 1e8) that integers one
+    apart would fall within the merge tolerance.
+    """
+    lo, hi = float(a[0] + b[0]), float(a[-1] + b[-1])
+    width = hi - lo
+    if (max(abs(lo), abs(hi)) >= 1e8 or width > 4.0 * a.size * b.size
+            or not (np.array_equal(a, np.round(a)) and np.array_equal(b, np.round(b)))):
+        return None
+    ia = (a - a[0]).astype(np.int64)
+    ib = (b - b[0]).astype(np.int64)
+    keys = np.add.outer(ia, ib).reshape(-1)
+    probs = np.bincount(keys, weights=np.multiply.outer(pa, pb).reshape(-1), minlength=int(width) + 1)
+    return lo + np.arange(probs.size, dtype=np.float64), probs
 
 
 def _unimodal_pmf(log_ratio: np.ndarray, mode: int) -> np.ndarray:
@@ -547,11 +577,15 @@ class Distribution:
         """Law of :math:`X + Y` for independent :math:`X \\sim` self, :math:`Y \\sim` other (also ``law + other``).
 
         All n*m pairwise sums are formed at once (outer sum), sorted with their
-        probabilities (products) and merged; cost O(nm log(nm)), no Python loop.
+        probabilities (products) and merged; cost O(nm log(nm)), no Python loop.  When
+        all atoms are integers the probabilities are accumulated on the integer range
+        instead, without sorting.
         """
         if not isinstance(other, Distribution):
             raise ValueError(f"convolve needs a Distribution, got {type(other).__name__}")
-        return self._make(*_sorted_outer_sum(self._atoms, self._probs, other._atoms, other._probs))
+        args = (self._atoms, self._probs, other._atoms, other._probs)
+        law = _integer_convolution(*args)
+        return self._make(*(law if law is not None else _sorted_outer_sum(*args)))
 
     def map(self, f: Callable[[np.ndarray], np.ndarray]) -> "Distribution":
         """Law of :math:`f(X)`; ``f`` is called once on the array of atoms, shape (n,) -> (n,)."""
@@ -674,12 +708,12 @@ class Distribution:
     # ------------------------------------------------------------ moments
     def mean(self) -> float:
         """:math:`E[X] = \\sum_i p_i x_i` (the value of Definition 1.17 when self is a return law)."""
-        return float(self._probs @ self._atoms)
+        return _dot(self._probs, self._atoms)
 
     def var(self) -> float:
         """:math:`\\mathrm{Var}[X]`, computed around the mean."""
         d = self._atoms - self.mean()
-        return max(float(self._probs @ (d * d)), 0.0)
+        return max(_dot(self._probs, d * d), 0.0)
 
     def std(self) -> float:
         """Standard deviation :math:`\\sqrt{\\mathrm{Var}[X]}`."""
@@ -688,7 +722,7 @@ class Distribution:
     def moment(self, k) -> float:
         """Raw moment :math:`E[X^k]` for an integer ``k >= 0``."""
         k = _nonneg_int(k, "k")
-        return float(self._probs @ self._atoms ** k)
+        return _dot(self._probs, self._atoms ** k)
 
     def min(self) -> float:
         """Smallest atom (the worst outcome)."""
@@ -700,7 +734,7 @@ class Distribution:
 
     def expected_utility(self, f: Callable[[np.ndarray], np.ndarray]) -> float:
         """:math:`\\int f\\,d\\nu = \\sum_i p_i f(x_i)`; ``f`` is vectorized, shape (n,) -> (n,)."""
-        return float(self._probs @ self._apply(f, "expected_utility"))
+        return _dot(self._probs, self._apply(f, "expected_utility"))
 
     # ------------------------------------------------------------ CDF and quantiles
     def cdf(self, x):
@@ -773,10 +807,10 @@ class Distribution:
         lo, hi = float(x[0]), float(x[-1])
         if abs(beta) * (hi - lo) > 1.0:
             ext = hi if beta > 0 else lo
-            value = ext + math.log(float(p @ np.exp(beta * (x - ext)))) / beta
+            value = ext + math.log(_dot(p, np.exp(beta * (x - ext)))) / beta
         else:
             m = self.mean()
-            value = m + math.log1p(float(p @ np.expm1(beta * (x - m)))) / beta
+            value = m + math.log1p(_dot(p, np.expm1(beta * (x - m)))) / beta
         return min(max(value, lo), hi)
 
     def evar(self, alpha) -> float:
@@ -800,19 +834,18 @@ class Distribution:
             return self.min()
         c = -math.log(alpha)
         y = x - x[0]
-
         y_max = float(y[-1])
 
         def log_mgf_and_gap(b: float) -> tuple[float, float]:
             # K(b) and g(b) = b K'(b) - K(b), with K'(b) = -(tilted mean of Y)
             if b * y_max <= 1.0:
                 em = np.expm1(-b * y)           # accurate when every b y is small
-                K = math.log1p(float(p @ em))
+                K = math.log1p(_dot(p, em))
                 pe = p * (em + 1.0)
             else:
                 pe = p * np.exp(-b * y)         # sum >= p[0] > 0: no underflow of the total
                 K = math.log(float(pe.sum()))
-            tilted_mean = float(pe @ y) / float(pe.sum())
+            tilted_mean = _dot(pe, y) / float(pe.sum())
             return K, -b * tilted_mean - K
 
         # bracket the root: g(lo) < c <= g(hi), with hi = 2 lo
@@ -852,7 +885,7 @@ class Distribution:
     def wasserstein1(self, other: "Distribution") -> float:
         """Wasserstein-1 distance :math:`\\int |F(x) - G(x)|\\,dx` to another law."""
         z, F, G = self._cdfs_on_union(other, "wasserstein1")
-        return float(np.abs(F[:-1] - G[:-1]) @ np.diff(z))
+        return _dot(np.abs(F[:-1] - G[:-1]), np.diff(z))
 
     def ks_distance(self, other: "Distribution") -> float:
         """Kolmogorov-Smirnov distance :math:`\\sup_x |F(x) - G(x)|` to another law."""

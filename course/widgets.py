@@ -242,7 +242,8 @@ class Interactive:
             self.figure.fig.canvas.draw_idle()
         else:
             buffer = io.BytesIO()
-            self.figure.fig.savefig(buffer, format="png")
+            # fast zlib level: the draw dominates, and the PNG only travels to the browser
+            self.figure.fig.savefig(buffer, format="png", pil_kwargs={"compress_level": 1})
             self.view.value = buffer.getvalue()
 
     def _repr_mimebundle_(self, **kwargs):

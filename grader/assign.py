@@ -31,7 +31,7 @@ from pathlib import Path
 import nbformat
 from nbformat import v4
 
-from grader.authoring import Session, mask_magics, grader_metadata, load_session, solution_blocks
+from grader.authoring import Session, grader_metadata, load_session, mask_magics, solution_blocks
 
 SETUP_CELL_ID = "self-check-setup"
 KEPT_CELL_METADATA = ("tags", "slideshow", "jupyter", "editable", "deletable")
@@ -95,6 +95,18 @@ def _kept_metadata(cell) -> dict:
     return {k: copy.deepcopy(v) for k, v in cell.get("metadata", {}).items() if k in KEPT_CELL_METADATA}
 
 
+def _free_id(cell, index: int, used: set) -> str:
+    """The source cell's id when valid and free, else ``cell-<index>``; marked as used."""
+    cell_id = cell.get("id")
+    if not (isinstance(cell_id, str) and _CELL_ID.fullmatch(cell_id) and cell_id not in used):
+        cell_id, n = f"cell-{index}", 0
+        while cell_id in used:
+            n += 1
+            cell_id = f"cell-{index}-{n}"
+    used.add(cell_id)
+    return cell_id
+
+
 def student_notebook(session: Session):
     """Build the student notebook of ``session`` (a new ``NotebookNode``; the source is untouched)."""
     questions = {q.id: q for q in session.questions}
@@ -108,23 +120,15 @@ def student_notebook(session: Session):
         question = questions.get(meta.get("id")) if meta else None
         metadata = _kept_metadata(cell)
         if cell.cell_type != "code":
-            cell_id = cell.get("id")
-            if not (isinstance(cell_id, str) and _CELL_ID.fullmatch(cell_id) and cell_id not in used):
-                cell_id = f"cell-{index}"
-            used.add(cell_id)
             new = copy.deepcopy(cell)
-            new["id"], new["metadata"] = cell_id, metadata
+            new["id"], new["metadata"] = _free_id(cell, index, used), metadata
             cells.append(new)
         elif question is None:
-            cell_id = cell.get("id")
-            if not (isinstance(cell_id, str) and _CELL_ID.fullmatch(cell_id) and cell_id not in used):
-                cell_id = f"cell-{index}"
-            used.add(cell_id)
             try:
                 source = student_source(cell.source)
             except ValueError as exc:
                 raise ValueError(f"cell {index}: {exc}") from None
-            cells.append(v4.new_code_cell(source, id=cell_id, metadata=metadata))
+            cells.append(v4.new_code_cell(source, id=_free_id(cell, index, used), metadata=metadata))
         else:
             value_name = question.name if question.kind == "value" else None
             try:
@@ -238,8 +242,8 @@ def main_assign(argv: list[str] | None = None) -> int:
                 print(f"{out} is up to date with {args.source}")
                 return 0
             state = "is out of date with" if out.exists() else "is missing for"
-            print(f"{out} {state} {args.source}: run `python -m grader assign {args.source}`"
-                  + ("" if args.out is None else f" --out {out}"), file=sys.stderr)
+            command = f"python -m grader assign {args.source}" + ("" if args.out is None else f" --out {out}")
+            print(f"{out} {state} {args.source}: run `{command}`", file=sys.stderr)
             return 1
         assign(args.source, out)
     except (ValueError, OSError) as exc:

@@ -419,7 +419,8 @@ def _parse(nb, path) -> Session:
         try:
             if meta:
                 question = _question(meta)
-            solution_blocks(cell.source, question.name if question and question.kind == "value" else None)
+            value_name = question.name if question is not None and question.kind == "value" else None
+            solution_blocks(cell.source, value_name)
         except ValueError as exc:
             raise ValueError(f"{where}: {exc}") from None
         if question is None:
@@ -441,7 +442,8 @@ def _parse(nb, path) -> Session:
     for q in questions.values():
         if q.kind == "function":
             if q.id not in hidden:
-                raise ValueError(f"function question {q.id} has no hidden cell (grader: {{'hidden_for': '{q.id}'}})")
+                raise ValueError(f"function question {q.id} has no hidden cell "
+                                 f"(a code cell with grader metadata {{'hidden_for': '{q.id}'}})")
             q = Question(q.id, q.kind, q.name, q.points, q.tolerance, q.public, hidden[q.id][1])
         final.append(q)
     import nbformat  # imported late: slow to import, and the self-check never needs it

@@ -35,6 +35,8 @@ from grader import sandbox as jail_module
 
 #: Version of the result-file layout (part of every job key).
 RESULT_SCHEMA = 1
+#: Folder of OUT holding the kernels' work folders while a batch runs (emptied at start and end).
+WORK_FOLDER = ".work"
 
 
 class GradingError(RuntimeError):
@@ -90,11 +92,13 @@ def _read_json(path: Path):
 
 # --------------------------------------------------------------------------- one run
 
-def _run_and_parse(nb, session, settings: Settings):
-    """Execute ``nb`` with the extraction cell; return (RunResult, answers)."""
+def _run_and_parse(nb, session, settings: Settings, workroot=None):
+    """Execute ``nb`` with the extraction cell in a fresh folder; return (RunResult, answers)."""
     from grader import extract, run
 
-    workdir = tempfile.mkdtemp(prefix="grader-work-")
+    if workroot is not None:
+        Path(workroot).mkdir(parents=True, exist_ok=True)
+    workdir = tempfile.mkdtemp(prefix="work-", dir=workroot)
     try:
         result = run.execute(nb, workdir, session=session, cell_timeout=settings.cell_timeout,
                              wall_timeout=settings.wall_timeout, limits=settings.limits,
@@ -112,8 +116,11 @@ def default_cache_dir(session) -> Path:
     return Path(session.path).resolve().parent.parent / ".grader-cache"
 
 
-def reference_answers(session, settings: Settings, cache_dir=None) -> tuple[dict, str]:
+def reference_answers(session, settings: Settings, cache_dir=None, workroot=None) -> tuple[dict, str]:
     """The reference answers of ``session`` and their key, computed once and cached.
+
+    The solution notebook runs like any submission (``workroot``: where its work folder is
+    made, default the temporary folder).
 
     Raises
     ------
@@ -130,7 +137,7 @@ def reference_answers(session, settings: Settings, cache_dir=None) -> tuple[dict
     cached = _read_json(path)
     if isinstance(cached, dict) and cached.get("key") == key:
         return cached["answers"], key
-    result, answers = _run_and_parse(session.notebook, session, settings)
+    result, answers = _run_and_parse(session.notebook, session, settings, workroot)
     broken = [f"{qid} ({a.get('message', '')})" for qid, a in answers.items()
               if a.get("type") in ("missing", "error")]
     if broken:
@@ -161,13 +168,15 @@ def _result(session, student, job_key, status, message, isolation, questions, se
 def grade_one(task) -> dict:
     """Grade one readable submission and write its result file (runs in a worker).
 
-    ``task`` is ``(student, key, nb, note, job_key, session, reference, settings, results_dir)``.
+    ``task`` is ``(student, key, nb, note, job_key, session, reference, settings, results_dir)``;
+    the work folder is made in ``results_dir/../.work``.
     """
     from grader import compare
 
     student, key, nb, note, job_key, session, reference, settings, results_dir = task
     try:
-        result, answers = _run_and_parse(nb, session, settings)
+        workroot = Path(results_dir).parent / WORK_FOLDER
+        result, answers = _run_and_parse(nb, session, settings, workroot)
         questions = {}
         for question in session.questions:
             points, message = compare.score(question, answers[question.id], reference[question.id])
@@ -200,30 +209,58 @@ def _worker_setup() -> None:
         os._exit(1)
 
 
-def _graded(tasks: list, jobs: int):
-    """Yield each task's result as it finishes, in this process or in ``jobs`` workers."""
-    if jobs <= 1 or len(tasks) <= 1:
-        for task in tasks:
-            yield grade_one(task)
-        return
-    context = multiprocessing.get_context("spawn")
-    pending = list(tasks)
-    suspects: dict[str, int] = {}
-    while pending:
-        with futures.ProcessPoolExecutor(max_workers=min(jobs, len(pending)), mp_context=context,
-                                         initializer=_worker_setup) as pool:
-            running = {pool.submit(grade_one, task): task for task in pending}
-            pending = []
-            for future in futures.as_completed(running):
-                task = running[future]
-                try:
-                    yield future.result()
-                except futures.process.BrokenProcessPool:
-                    suspects[task[1]] = suspects.get(task[1], 0) + 1
-                    if suspects[task[1]] >= 2:
-                        yield _worker_died(task)
-                    else:
-                        pending.append(task)
+def _pool(workers: int) -> futures.ProcessPoolExecutor:
+    """A pool of ``workers`` processes tied to this one.
+
+    Workers are forked when this process runs a single thread (they start at once, with
+    every module already imported); otherwise they are spawned (a fork could inherit a lock
+    held by another thread).
+    """
+    import threading
+
+    fork = threading.active_count() == 1 and "fork" in multiprocessing.get_all_start_methods()
+    context = multiprocessing.get_context("fork" if fork else "spawn")
+    return futures.ProcessPoolExecutor(max_workers=workers, mp_context=context,
+                                       initializer=_worker_setup)
+
+
+def _graded(tasks: list, jobs: int, make_bar):
+    """Yield each task's result as it finishes, in this process or in ``jobs`` workers.
+
+    ``make_bar()`` gives the progress bar, made once the workers are started (the bar's
+    monitor thread would otherwise forbid forking them).
+    """
+    bar = None
+    try:
+        if jobs <= 1 or len(tasks) <= 1:
+            bar = make_bar()
+            for task in tasks:
+                row = grade_one(task)
+                bar.update(1)
+                yield row
+            return
+        pending = list(tasks)
+        suspects: dict[str, int] = {}
+        while pending:
+            with _pool(min(jobs, len(pending))) as pool:
+                running = {pool.submit(grade_one, task): task for task in pending}
+                pending = []
+                bar = bar or make_bar()
+                for future in futures.as_completed(running):
+                    task = running[future]
+                    try:
+                        row = future.result()
+                    except futures.process.BrokenProcessPool:
+                        suspects[task[1]] = suspects.get(task[1], 0) + 1
+                        if suspects[task[1]] < 2:
+                            pending.append(task)
+                            continue
+                        row = _worker_died(task)
+                    bar.update(1)
+                    yield row
+    finally:
+        if bar is not None:
+            bar.close()
 
 
 def _worker_died(task) -> dict:
@@ -295,7 +332,8 @@ def grade_folder(session, submissions, out, *, jobs: int | None = None,
     results_dir.mkdir(parents=True, exist_ok=True)
     for stale in results_dir.glob(".*.tmp"):
         stale.unlink(missing_ok=True)
-    reference, reference_key = reference_answers(session, settings, cache_dir)
+    shutil.rmtree(out / WORK_FOLDER, ignore_errors=True)  # left by a killed batch
+    reference, reference_key = reference_answers(session, settings, cache_dir, out / WORK_FOLDER)
     rows: dict[str, dict] = {}
     tasks = []
     for entry in found:
@@ -316,11 +354,13 @@ def grade_folder(session, submissions, out, *, jobs: int | None = None,
         else:
             tasks.append((entry.student, entry.key, read.nb, read.note, job_key, session,
                           reference, settings, str(results_dir)))
-    with tqdm(total=len(found), initial=len(found) - len(tasks), unit="notebook",
-              desc=f"grading {session.session_id}", disable=not progress) as bar:
-        for row in _graded(tasks, jobs):
-            rows[row["student"]] = row
-            bar.update(1)
+    def make_bar():
+        return tqdm(total=len(found), initial=len(found) - len(tasks), unit="notebook",
+                    desc=f"grading {session.session_id}", disable=not progress)
+
+    for row in _graded(tasks, jobs, make_bar):
+        rows[row["student"]] = row
+    shutil.rmtree(out / WORK_FOLDER, ignore_errors=True)
     ordered = [rows[s.student] for s in found]
     report.write_reports(session, ordered, out)
     return ordered

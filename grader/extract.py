@@ -414,7 +414,8 @@ def extraction_source(session: Session, nonce: str, *, call_timeout: float = DEF
             f"{float(call_timeout)!r}, {budget!r}, _grader_encode_value)")
     cleanup = ('globals().pop("_grader_encode_value", None)\n'
                'globals().pop("_grader_run_extraction", None)')
-    return "# Answer extraction (added by the grader)\n" + _kernel_code() + "\n\n" + call + "\n" + cleanup + "\n"
+    header = "# Answer extraction (added by the grader)\n"
+    return header + _kernel_code() + "\n\n" + call + "\n" + cleanup + "\n"
 
 
 def encode_value(obj) -> dict:
@@ -551,7 +552,8 @@ def validate_answer(answer, kind: str) -> dict:
     return answer
 
 
-def parse_answers(text: str, nonce: str, session: Session, max_bytes: int = DEFAULT_MAX_BYTES) -> dict[str, dict]:
+def parse_answers(text: str, nonce: str, session: Session,
+                  max_bytes: int = DEFAULT_MAX_BYTES) -> dict[str, dict]:
     """Read the answers that the extraction cell printed.
 
     Parameters
@@ -582,9 +584,11 @@ def parse_answers(text: str, nonce: str, session: Session, max_bytes: int = DEFA
         text = text.decode("utf-8", "replace")
     framed = [line.rstrip("\r") for line in str(text).split("\n") if line.startswith(nonce)]
     if not framed:
-        return every("no answers came out of the notebook: the kernel died or its last cell did not finish")
+        return every("no answers came out of the notebook: the kernel died or its last cell "
+                     "did not finish")
     if len(framed) > 1:
-        return every(f"{len(framed)} answer lines instead of one: the output was tampered with, so none is accepted")
+        return every(f"{len(framed)} answer lines instead of one: the output was tampered with, "
+                     "so none is accepted")
     line = framed[0]
     if len(line.encode("utf-8", "surrogatepass")) > max_bytes:
         return every(f"the answers are larger than {max_bytes} bytes")

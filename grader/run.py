@@ -28,8 +28,8 @@ import json
 import os
 import time
 import uuid
-from pathlib import Path
 
+import nbformat
 import zmq
 from jupyter_client.kernelspec import KernelSpec
 from jupyter_client.manager import AsyncKernelManager
@@ -185,7 +185,12 @@ class CappedNotebookClient(NotebookClient):
         self._answers_size = 0
         self.errors: list[tuple[int, str]] = []
         self.timeouts: list[int] = []
+        self.current_cell = -1
         self.on_cell_error = self._record_error
+        self.on_cell_execute = self._record_start
+
+    def _record_start(self, cell, cell_index):
+        self.current_cell = cell_index
 
     def _record_error(self, cell, cell_index, execute_reply):
         content = execute_reply.get("content", {}) if execute_reply else {}
@@ -214,8 +219,8 @@ class CappedNotebookClient(NotebookClient):
             if cell_index not in self._truncated and kind in ("stream", "display_data",
                                                               "execute_result", "error"):
                 self._truncated.add(cell_index)
-                cell.outputs.append({"output_type": "stream", "name": "stderr",
-                                     "text": "[further output of this cell dropped by the grader]\n"})
+                cell.outputs.append(nbformat.v4.new_output(
+                    "stream", name="stderr", text="[further output of this cell dropped by the grader]\n"))
             return None
         self._per_cell[cell_index] = used + size
         self._total += size
@@ -223,8 +228,6 @@ class CappedNotebookClient(NotebookClient):
 
 
 def _extraction_cell(source: str):
-    import nbformat
-
     cell = nbformat.v4.new_code_cell(source)
     cell.metadata[_EXTRACTION_KEY] = True
     return cell
@@ -283,9 +286,11 @@ async def _execute(client, km, wall_timeout, log_path, n_cells):
                                "was stopped; the questions not yet answered get no points")
         error = task.exception()
         if isinstance(error, DeadKernelError):
-            where = client.code_cells_executed
-            return "killed", (f"the kernel died during code cell {where} (it crashed, was "
-                              "killed by a resource limit, or exited)")
+            where = client.current_cell
+            during = ("while the answers were read" if where == client.extraction_index
+                      else f"during cell {where + 1} of {n_cells}")
+            return "killed", (f"the kernel died {during} (it crashed, exited, or hit a "
+                              "resource limit); the questions not yet answered get no points")
         if error is not None:
             tail = _log_tail(log_path)
             detail = f": {tail.splitlines()[-1]}" if tail else ""
@@ -294,9 +299,16 @@ async def _execute(client, km, wall_timeout, log_path, n_cells):
     finally:
         if not task.done():
             task.cancel()
+        # nbclient leaves a kernel manager it was given running: stop the client's channels
+        # (their heartbeat thread would live on) and kill the kernel here.
+        if client.kc is not None:
+            client.kc.stop_channels()
+            client.kc = None
         try:
             if km.has_kernel:
                 await km.shutdown_kernel(now=True)
+            else:
+                await km.cleanup_resources()
         except Exception:  # the kernel is gone either way; the jail kills what is left
             pass
 

@@ -100,7 +100,7 @@ class Limits:
     def __post_init__(self):
         for field in dataclasses.fields(self):
             value = getattr(self, field.name)
-            if value is not None and (not isinstance(value, int) or value <= 0):
+            if value is not None and (type(value) is not int or value <= 0):
                 raise ValueError(f"limit {field.name} must be a positive int or None, got {value!r}")
 
 
@@ -374,6 +374,9 @@ class Jail:
         for font_list in _matplotlib_font_caches():
             args += ro_bind(str(font_list), f"{cache}/{font_list.name}")
         args += parents(self.path) + ["--bind", str(self.workdir), self.path, "--chdir", self.path]
+        # Nothing but the sized tmpfs and the work folder stays writable (bubblewrap's own
+        # root and /dev are unbounded tmpfs).
+        args += ["--remount-ro", "/dev", "--remount-ro", "/"]
         env = {"PATH": f"{os.path.dirname(sys.executable)}:/usr/local/bin:/usr/bin:/bin",
                "HOME": JAIL_HOME, "USER": "student", "LOGNAME": "student", "LANG": "C.UTF-8",
                "PYTHONPATH": KIT_DIR, "PYTHONNOUSERSITE": "1", "TMPDIR": "/tmp",

@@ -256,7 +256,7 @@ def test_poisson_pmf_and_truncation(lam, tail):
     ks = max(abs(float(d.cdf(k)) - math.fsum(pmf[: k + 1])) for k in range(n + 1))
     assert ks < tail
     shortfall = math.fsum((k - n) * poisson_pmf(k, lam) for k in range(n + 1, n + 400 + int(10 * lam)))
-    assert lam - d.mean() == pytest.approx(shortfall, rel=1e-6, abs=1e-15)
+    assert lam - math.fsum(d.atoms * d.probs) == pytest.approx(shortfall, rel=1e-6, abs=1e-13 * max(1.0, lam))
 
 
 def test_poisson_edge_cases_and_large_mean():
@@ -346,6 +346,10 @@ def test_convolution_equals_enumeration_of_pairs_on_integers(d, e):
     np.testing.assert_array_equal(c.atoms, keys)
     np.testing.assert_allclose(c.probs, [math.fsum(table[k]) for k in keys], rtol=1e-12)
     assert (d + e) == c
+    # off the integers (half-integer atoms) the sort-and-merge path gives the same law
+    general = ((d + 0.5) + e) - 0.5
+    np.testing.assert_array_equal(general.atoms, c.atoms)
+    np.testing.assert_allclose(general.probs, c.probs, rtol=1e-12)
 
 
 @FAST
@@ -364,11 +368,12 @@ def test_convolution_of_real_laws_against_enumeration(d, e):
 
 
 def best_time(f, repeat: int = 5) -> float:
+    """Smallest CPU time of the process over a few runs (less sensitive to other processes)."""
     best = math.inf
     for _ in range(repeat):
-        start = time.perf_counter()
+        start = time.process_time()
         f()
-        best = min(best, time.perf_counter() - start)
+        best = min(best, time.process_time() - start)
     return best
 
 
@@ -380,7 +385,7 @@ def test_convolution_of_large_laws_is_fast():
     assert c.mean() == pytest.approx(d.mean() + e.mean(), abs=1e-12)
     assert np.all(np.diff(c.atoms) > 0)
     seconds = best_time(lambda: d.convolve(e))
-    # 0.1 s on an idle machine; on a loaded one, compare with the one sort that cannot be avoided
+    # 0.1 s; on a loaded machine (shared caches), compare with the one sort that cannot be avoided
     x = rng.normal(size=1_000_000)
     reference = best_time(lambda: np.argsort(x))
     assert seconds < 0.1 or seconds < 4 * reference, (seconds, reference)

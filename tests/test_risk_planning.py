@@ -20,7 +20,7 @@ import pytest
 
 from bruteforce import all_deterministic_markov, random_mdp, random_policy, return_law, trajectories
 from course.distribution import Distribution
-from course.dp import backward_induction
+from course.dp import backward_induction, evaluate
 from course.mdp import FiniteMDP
 from course.policies import HistoryPolicy
 from course.risk_planning import (CvarSolution, EntropicSolution, FrontPiece, RewardSumPolicy,
@@ -145,26 +145,25 @@ def extreme_dp(mdp, worst: bool) -> np.ndarray:
 
 # =============================================================================== entropic
 
-@pytest.mark.parametrize("beta", [-3.0, -0.4, 0.6, 2.5])
-def test_entropic_equals_best_markov_policy(tiny_mdp, beta):
+def test_entropic_equals_best_markov_policy(tiny_mdp):
     mdp = tiny_mdp
-    sol = entropic_backward_induction(mdp, beta)
-    assert isinstance(sol, EntropicSolution)
-    assert sol.V.shape == (mdp.horizon + 1, mdp.n_states) and sol.Q.shape == (mdp.horizon, mdp.n_states, mdp.n_actions)
-    assert np.all(sol.V[-1] == 0)
-    starts = [s for s in range(mdp.n_states)]
-    best_state = np.full(mdp.n_states, -np.inf)
-    best_mu = -np.inf
-    for policy in all_deterministic_markov(mdp):
-        for s in starts:
-            best_state[s] = max(best_state[s], law(mdp, policy, state=s).entropic(beta))
-        best_mu = max(best_mu, law(mdp, policy).entropic(beta))
+    S = mdp.n_states
+    policies = list(all_deterministic_markov(mdp))
+    # exact laws of every deterministic Markov policy, from each state and from mu
+    laws_from = [[law(mdp, policy, state=s) for s in range(S)] + [law(mdp, policy)] for policy in policies]
     scale = 1.0 + reward_ranges(mdp)[0]
-    np.testing.assert_allclose(sol.V[0], best_state, rtol=0, atol=1e-10 * scale)
-    assert sol.value == pytest.approx(best_mu, abs=1e-10 * scale)
-    # the returned policy attains the optimum
-    assert law(mdp, sol.policy).entropic(beta) == pytest.approx(best_mu, abs=1e-10 * scale)
-    assert np.all(mdp.allowed[np.arange(mdp.horizon)[:, None], np.arange(mdp.n_states), sol.policy])
+    for beta in (-3.0, -0.4, 0.6, 2.5):
+        sol = entropic_backward_induction(mdp, beta)
+        assert isinstance(sol, EntropicSolution)
+        assert sol.V.shape == (mdp.horizon + 1, S) and sol.Q.shape == (mdp.horizon, S, mdp.n_actions)
+        assert np.all(sol.V[-1] == 0)
+        values = np.array([[d.entropic(beta) for d in row] for row in laws_from])  # (policies, S + 1)
+        best = values.max(axis=0)
+        np.testing.assert_allclose(sol.V[0], best[:S], rtol=0, atol=1e-10 * scale)
+        assert sol.value == pytest.approx(best[S], abs=1e-10 * scale)
+        # the returned policy attains the optimum, and plays admissible actions only
+        assert law(mdp, sol.policy).entropic(beta) == pytest.approx(best[S], abs=1e-10 * scale)
+        assert np.all(mdp.allowed[np.arange(mdp.horizon)[:, None], np.arange(S), sol.policy])
 
 
 @pytest.mark.parametrize("beta", [-2.0, 0.0, 1.5])
@@ -206,10 +205,9 @@ def test_entropic_large_beta_closed_form_on_safe_or_risky():
     # are independent, so the entropic value of H steps is H times the best one-step value.
     H = 10
     mdp = safe_or_risky(H)
+    risky = 2.0 + (math.log1p(math.exp(-100.0)) - math.log(2)) / 50.0  # b at beta = 50
     for beta in (50.0, -50.0):
         sol = entropic_backward_induction(mdp, beta)
-        risky = 2.0 + math.log1p(math.exp(-2 * beta)) / beta - math.log(2) / beta if beta > 0 else \
-            (math.log1p(math.exp(2 * beta)) - math.log(2)) / beta
         # beta = +50 seeks the best case (b: 2 per step), beta = -50 fears the worst (a: 1 per step)
         expected_action, per_step = (1, risky) if beta > 0 else (0, 1.0)
         assert np.all(sol.policy == expected_action)
@@ -350,14 +348,15 @@ def test_entropic_front_breakpoints_are_crossings(seed, S, A, H):
         def gap(beta):
             return law_l.entropic(beta) - law_r.entropic(beta)
 
-        # the left policy is at least as good just before b, the right one just after: their
-        # entropic values cross within tol of b (a root of the gap lies in [b - tol, b + tol])
+        # the left policy is better inside its piece, the right one inside its own; the crossing
+        # of their entropic values, found by bisection on the exact laws, is within tol/2 of b
+        a, c = 0.5 * (left.beta_low + b), 0.5 * (b + right.beta_high)
+        assert gap(a) >= -1e-12 and gap(c) <= 1e-12
         assert gap(b - tol) >= -1e-12 and gap(b + tol) <= 1e-12
-        a, c = b - tol, b + tol
-        for _ in range(60):
+        for _ in range(80):
             m = 0.5 * (a + c)
             a, c = (m, c) if gap(m) >= 0 else (a, m)
-        assert abs(0.5 * (a + c) - b) <= tol
+        assert abs(0.5 * (a + c) - b) <= tol / 2 + 1e-12
 
 
 @pytest.mark.parametrize("seed,n_pieces,door", [(34, 1, False), (34, 1, True), (21, None, False)])
@@ -389,6 +388,17 @@ def test_entropic_front_ignores_states_that_are_never_reached(seed, n_pieces, do
         reached = reached_pairs(mdp, pieces[k].policy)
         assert all(s != 2 for _, s in reached)
         assert any(pieces[k].policy[t, s] != pieces[k + 1].policy[t, s] for t, s in reached)
+
+
+def test_entropic_front_ending_at_zero_reports_means():
+    # at beta = 0 the value of a piece is the mean return of its policy (Definition 1.17)
+    mdp = random_mdp(np.random.default_rng(11), 3, 2, 3)
+    for lo, hi in ((-2.0, 0.0), (0.0, 2.0)):
+        pieces = entropic_front(mdp, lo, hi, n_grid=16)
+        piece = pieces[-1] if hi == 0.0 else pieces[0]
+        mean = float(mdp.mu @ evaluate(mdp, piece.policy)[0])
+        assert (piece.value_high if hi == 0.0 else piece.value_low) == pytest.approx(mean, abs=1e-12)
+        assert mean == pytest.approx(law(mdp, piece.policy).mean(), abs=1e-12)
 
 
 def test_entropic_front_of_safe_or_risky_switches_at_zero():

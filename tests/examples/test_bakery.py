@@ -1,8 +1,11 @@
 """The bakery (Example 1.1, Proposition 1.2, Exercise 1.1) and learning the demand from sales.
 
 Independent truths: the expected profit summed atom by atom and maximized over the integers; the
-Poisson probabilities from ``math``; for Kaplan-Meier, a delta-method standard error computed from
-the true demand and stock laws, and the exact law of the censored sales for the naive estimate.
+Poisson probabilities from ``math``; the CVaR of the profit law (``Distribution.cvar``) for the
+closed form of ``cvar_profit`` and by brute force over the integers for ``cvar_optimal_quantity``;
+``Distribution.from_samples(...).quantile`` for the plug-in quantity; for Kaplan-Meier, a
+delta-method standard error computed from the true demand and stock laws, and the exact law of the
+censored sales for the naive estimate (also the limits reached by ``bake_and_learn``).
 """
 
 from __future__ import annotations
@@ -15,8 +18,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from course.distribution import Distribution
-from course.examples.bakery import (bake_and_learn, cvar_optimal_quantity, cvar_profit, daily_profit, expected_profit,
-                                    kaplan_meier, naive_demand_estimate, optimal_quantity,
+from course.examples.bakery import (bake_and_learn, cvar_optimal_quantity, cvar_profit, daily_profit,
+                                    expected_profit, kaplan_meier, naive_demand_estimate, optimal_quantity,
                                     plug_in_quantity, profit_law, salvage_parameters, simulate_sales)
 
 

@@ -199,3 +199,17 @@ def test_untouched_student_notebook_runs_without_error(tmp_path):
     assert "NotImplementedError" in outputs["q3-check"]
     assert "NotImplementedError" in outputs["q4-check"]
     assert json.dumps(outputs).count("Traceback") == 0
+
+
+def test_cell_ids_stay_unique_when_the_source_ids_clash(tmp_path):
+    nb = nbformat.read(SOURCE, as_version=4)
+    nb.cells[0]["id"] = "q1"          # taken by question q1's cell in the student version
+    nb.cells[1]["id"] = "cell-2"      # the fallback id of cell 2
+    nb.cells[2]["id"] = "imports"     # the id of cell 1 in the fixture
+    nb.cells[3]["id"] = "cell-1"
+    path = tmp_path / "solutions" / "clash.ipynb"
+    path.parent.mkdir()
+    nbformat.write(nb, path)
+    student = nbformat.reads(render(load_session(path)), as_version=4)
+    ids = [c.id for c in student.cells]
+    assert len(ids) == len(set(ids)) and "q1" in ids and "q1-check" in ids

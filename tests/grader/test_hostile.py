@@ -167,7 +167,8 @@ def graded(tmp_path_factory):
     folder = root / "submissions"
     folder.mkdir()
     for student, nb in submissions().items():
-        nbformat.write(nb, folder / f"{student}.ipynb")
+        # Plain JSON: nbformat.write would repair the duplicate cell ids on purpose here.
+        (folder / f"{student}.ipynb").write_text(json.dumps(nb), encoding="utf-8")
     session = authoring.load_session(FIXTURE / "solutions" / "fixture.ipynb")
     started = time.monotonic()
     rows = batch.grade_folder(session, folder, root / "out", jobs=2, cell_timeout=CELL_TIMEOUT,
@@ -255,7 +256,10 @@ def test_monkeypatching_numpy_and_builtins_changes_no_score(graded):
 
 
 def test_deleted_duplicated_split_and_reordered_cells(graded):
-    rows, _, _ = graded
+    rows, _, root = graded
+    on_disk = json.loads((root / "submissions" / "split.ipynb").read_text())
+    ids = [cell.get("id") for cell in on_disk["cells"]]
+    assert len(ids) > len(set(ids))  # the duplicate cell id did reach the grader
     deleted = rows["deleted"]
     assert points(deleted) == {"q1": 2, "q2": 0, "q3": 3, "q4": 3}
     assert "missing" in deleted["questions"]["q2"]["message"]

@@ -50,8 +50,9 @@ def test_unknown_levels_are_refused(tmp_path):
 
 
 def test_level_none_warns_loudly():
-    with pytest.warns(RuntimeWarning, match="SANDBOX DISABLED"):
+    with pytest.warns(RuntimeWarning) as record:
         assert sandbox.resolve_level("none") == "none"
+    assert any("SANDBOX DISABLED" in str(w.message) for w in record)
 
 
 def test_auto_is_bwrap_when_usable():

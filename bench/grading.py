@@ -1,0 +1,118 @@
+"""Speed of batch grading against bare notebook execution, measured side by side in one run.
+
+Run:  python bench/grading.py [--copies 20] [--repeat 1] [--session SOURCE.ipynb]
+
+Three figures for the same ``--copies`` notebooks (copies of a session's solution):
+
+1. bare execution: one Python process running each notebook serially with nbclient's
+   ``NotebookClient``, default kernel, no limits (the floor: kernel start-up, the cells,
+   shutdown);
+2. ``python -m grader grade ... --jobs 1 --force``: the real command line, end to end
+   (interpreter start, jail, extraction cell, scoring, result files and reports);
+3. the same with ``--jobs 2``.
+
+Printed: total and per-notebook seconds, grading per notebook relative to bare execution
+(target at most 1.25 with one job) and the throughput of two jobs relative to one (target at
+least 1.7 on a two-core machine). The reference answers are computed once beforehand (they
+are cached by the grader and would be shared by every batch of the session). With
+``--repeat R`` the three runs are repeated R times, interleaved, and the best of each kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_SOURCE = REPO / "tests" / "fixtures" / "session" / "solutions" / "fixture.ipynb"
+
+
+#: The bare baseline, run as its own process like the grading command (imports included).
+BARE = """
+import sys
+import nbformat
+from nbclient import NotebookClient
+for path in sys.argv[1:]:
+    nb = nbformat.read(path, as_version=4)
+    NotebookClient(nb, timeout=60, kernel_name="python3", allow_errors=True).execute()
+"""
+
+
+def bare(paths: list[Path]) -> float:
+    """Seconds to execute every notebook serially with plain nbclient, in a fresh process."""
+    start = time.perf_counter()
+    done = subprocess.run([sys.executable, "-c", BARE, *map(str, paths)],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    elapsed = time.perf_counter() - start
+    if done.returncode != 0:
+        raise SystemExit(f"bare execution failed:\n{done.stderr[-2000:]}")
+    return elapsed
+
+
+def grade(session_dir: Path, key: str, submissions: Path, out: Path, jobs: int) -> float:
+    """Seconds for one run of the grading command line (``--force``: everything is graded)."""
+    command = [sys.executable, "-m", "grader", "grade", key, str(submissions), "--out", str(out),
+               "--jobs", str(jobs), "--force", "--solutions", str(session_dir)]
+    start = time.perf_counter()
+    done = subprocess.run(command, capture_output=True, text=True)
+    elapsed = time.perf_counter() - start
+    if done.returncode != 0:
+        raise SystemExit(f"grading failed ({done.returncode}):\n{done.stderr[-2000:]}")
+    return elapsed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--copies", type=int, default=20)
+    parser.add_argument("--repeat", type=int, default=1, help="rounds; the best of each is kept")
+    parser.add_argument("--session", type=Path, default=DEFAULT_SOURCE,
+                        help="a session source notebook (default: the grader's fixture)")
+    args = parser.parse_args()
+
+    from grader import authoring, sandbox
+
+    session = authoring.load_session(args.session)
+    level = sandbox.resolve_level("auto")
+    with tempfile.TemporaryDirectory(prefix="grading-bench-") as tmp:
+        root = Path(tmp)
+        solutions = root / "solutions"
+        solutions.mkdir()
+        shutil.copy(args.session, solutions / args.session.name)
+        submissions = root / "submissions"
+        submissions.mkdir()
+        paths = []
+        for i in range(args.copies):
+            paths.append(submissions / f"student{i:02d}.ipynb")
+            shutil.copy(args.session, paths[-1])
+        empty = root / "empty"
+        empty.mkdir()
+        grade(solutions, session.session_id, empty, root / "warm", 1)  # caches the reference
+
+        t_bare = t_one = t_two = float("inf")
+        for _ in range(max(1, args.repeat)):
+            t_bare = min(t_bare, bare(paths))
+            t_one = min(t_one, grade(solutions, session.session_id, submissions, root / "out1", 1))
+            t_two = min(t_two, grade(solutions, session.session_id, submissions, root / "out2", 2))
+        grades = (root / "out1" / "grades.csv").read_text()
+        assert grades == (root / "out2" / "grades.csv").read_text()
+
+    n = args.copies
+    full = grades.count(f",{session.max_points:g},{session.max_points:g},ok,")
+    print(f"session {session.session_id} ({session.name}), {n} copies of the solution, "
+          f"sandbox {level}, {os.cpu_count()} cores; {full}/{n} graded full marks")
+    print(f"{'':28}{'total s':>9}{'per notebook s':>16}{'ratio':>8}")
+    print(f"{'bare nbclient, serial':28}{t_bare:9.2f}{t_bare / n:16.3f}{1:8.2f}")
+    print(f"{'grade --jobs 1':28}{t_one:9.2f}{t_one / n:16.3f}{t_one / t_bare:8.2f}"
+          "   (target <= 1.25 x bare)")
+    print(f"{'grade --jobs 2':28}{t_two:9.2f}{t_two / n:16.3f}{t_two / t_bare:8.2f}")
+    print(f"throughput of --jobs 2 over --jobs 1: {t_one / t_two:.2f} x   (target >= 1.7 x)")
+
+
+if __name__ == "__main__":
+    main()

@@ -21,6 +21,7 @@ rerun ends with the same results, hence the same ``grades.csv``.
 from __future__ import annotations
 
 import concurrent.futures as futures
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -318,8 +319,6 @@ def grade_folder(session, submissions, out, *, jobs: int | None = None,
     ValueError
         For a missing submissions folder or bad settings.
     """
-    from tqdm import tqdm
-
     if jobs is None:
         jobs = os.cpu_count() or 1
     if jobs < 1:
@@ -330,6 +329,42 @@ def grade_folder(session, submissions, out, *, jobs: int | None = None,
     out = Path(out)
     results_dir = out / "results"
     results_dir.mkdir(parents=True, exist_ok=True)
+    with _exclusive(out / ".batch.lock"):
+        return _grade_locked(session, found, out, results_dir, settings, jobs, force,
+                             cache_dir, progress)
+
+
+@contextlib.contextmanager
+def _exclusive(path: Path, wait: float = 10.0):
+    """Hold an exclusive lock on ``path`` (one batch per output folder at a time).
+
+    The lock dies with its process, so a batch killed with SIGKILL leaves none behind; a
+    new batch waits up to ``wait`` seconds for the workers of a killed one to be gone.
+    """
+    import fcntl
+    import time
+
+    with open(path, "a") as handle:
+        deadline = time.monotonic() + wait
+        while True:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise GradingError(f"another batch is writing into {path.parent}") from None
+                time.sleep(0.1)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _grade_locked(session, found, out, results_dir, settings, jobs, force, cache_dir, progress):
+    """The body of :func:`grade_folder`, run while holding the output folder's lock."""
+    from tqdm import tqdm
+
+    level, max_bytes = settings.isolation, settings.max_bytes
     for stale in results_dir.glob(".*.tmp"):
         stale.unlink(missing_ok=True)
     shutil.rmtree(out / WORK_FOLDER, ignore_errors=True)  # left by a killed batch
@@ -354,6 +389,7 @@ def grade_folder(session, submissions, out, *, jobs: int | None = None,
         else:
             tasks.append((entry.student, entry.key, read.nb, read.note, job_key, session,
                           reference, settings, str(results_dir)))
+
     def make_bar():
         return tqdm(total=len(found), initial=len(found) - len(tasks), unit="notebook",
                     desc=f"grading {session.session_id}", disable=not progress)

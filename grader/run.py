@@ -356,6 +356,8 @@ def execute(nb, workdir, *, session=None, cell_timeout: float = 60,
         raise ValueError(f"wall_timeout must be positive, got {wall_timeout}")
     level = sandbox if sandbox == "bwrap" else jail_module.resolve_level(sandbox)
     limits = limits or jail_module.Limits()
+    if limits.cpu_seconds is None:
+        limits = dataclasses.replace(limits, cpu_seconds=int(wall_timeout) + 60)
     output_limits = output_limits or OutputLimits()
     started = time.monotonic()
     run_nb = _clean_copy(nb)

@@ -72,14 +72,15 @@ _PASSED_VARIABLES = ("MPLBACKEND", "TZ")
 
 @dataclasses.dataclass(frozen=True)
 class Limits:
-    """Resource limits of one kernel (each ``None`` means: leave the inherited limit).
+    """Resource limits of one kernel (``None``: leave the inherited limit, but see CPU).
 
     Attributes
     ----------
     address_space : int or None
         Virtual memory of each process, in bytes (default 4 GiB).
     cpu_seconds : int or None
-        CPU time of each process, in seconds.
+        CPU time of each process, in seconds; ``None`` lets :func:`grader.run.execute` use
+        the notebook's wall-clock limit plus a minute (a backstop: the wall clock rules).
     processes : int or None
         Processes and threads the kernel may run at once, beyond those its user already runs
         in the same user namespace.
@@ -92,7 +93,7 @@ class Limits:
     """
 
     address_space: int | None = 4 * 1024**3
-    cpu_seconds: int | None = 600
+    cpu_seconds: int | None = None
     processes: int | None = 256
     file_size: int | None = 256 * 1024**2
     open_files: int | None = 1024
@@ -432,7 +433,7 @@ def bwrap_usable() -> bool:
     with tempfile.TemporaryDirectory(prefix="grader-probe-") as workdir:
         try:
             with Jail("bwrap", workdir, Limits()) as jail:
-                code = "import zmq, os; assert os.getuid() != 0 or True"
+                code = "import zmq, ipykernel"
                 argv = jail.wrap(jail.launcher_argv() + ["--probe", "-c", code])
                 options = jail.popen_options()
                 done = subprocess.run(argv, capture_output=True, timeout=60, **options)

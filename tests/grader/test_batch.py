@@ -241,3 +241,12 @@ def test_a_solution_that_does_not_answer_is_the_graders_failure(tmp_path, capsys
 def test_points_are_formatted_compactly():
     assert [report.format_points(x) for x in (2, 2.0, 2 / 3 * 3, 1 / 3, 0.5, 0)] == \
         ["2", "2", "2", "0.3333", "0.5", "0"]
+
+
+def test_one_batch_at_a_time_per_output_folder(tmp_path):
+    with batch._exclusive(tmp_path / ".batch.lock"):
+        with pytest.raises(batch.GradingError, match="another batch"):
+            with batch._exclusive(tmp_path / ".batch.lock", wait=0.2):
+                pass
+    with batch._exclusive(tmp_path / ".batch.lock", wait=0.2):
+        pass  # released when the first batch ends

@@ -278,6 +278,9 @@ def test_the_kernel_cannot_read_solutions_nor_cached_answers(graded, tmp_path):
     nb.cells.append(code(f"import os\nprint([os.path.exists(p) for p in {targets!r}])"))
     result = run.execute(nb, tmp_path, cell_timeout=10, sandbox="bwrap")
     assert result.nb.cells[-1].outputs[0]["text"] == "[False, False, False]\n"
+    with pytest.warns(RuntimeWarning):  # without the jail the very same cell sees them all
+        bare = run.execute(nb, tmp_path, cell_timeout=10, sandbox="none")
+    assert bare.nb.cells[-1].outputs[0]["text"] == "[True, True, True]\n"
 
 
 @needs_bwrap

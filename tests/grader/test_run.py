@@ -64,6 +64,15 @@ def test_a_kernel_that_exits_is_reported_killed(tmp_path):
     assert result.status == "killed" and "died" in result.message
 
 
+def test_the_cpu_limit_kills_a_busy_kernel(tmp_path):
+    limits = sandbox.Limits(cpu_seconds=3)
+    started = time.monotonic()
+    result = execute(notebook("while True:\n    pass", "print('never')"), tmp_path,
+                     cell_timeout=30, wall_timeout=60, limits=limits)
+    assert result.status == "killed" and "cell 1 of 2" in result.message
+    assert time.monotonic() - started < 20
+
+
 def test_sys_exit_and_keyboard_interrupt_are_cell_errors(tmp_path):
     result = execute(notebook("import sys\nsys.exit(3)", "raise KeyboardInterrupt", "print('alive')"),
                      tmp_path)

@@ -204,7 +204,7 @@ def simulate(mdp: FiniteMDP, policy, n: int, rng, initial_state=None) -> Traject
 
 def _action_chooser(mdp: FiniteMDP, policy):
     """A function ``(t, states, actions, rewards, rng) -> actions at t`` for any kind of policy."""
-    H, S, A = mdp.horizon, mdp.n_states, mdp.n_actions
+    H = mdp.horizon
     if isinstance(policy, HistoryPolicy):
         return lambda t, st, ac, rw, rng: _checked(mdp, t, st[:, -1], np.asarray(policy.act(t, st, ac, rw, rng)))
     if is_history_dependent(policy):

@@ -24,7 +24,8 @@ visits they got.
 Runs, step sizes, exploration
 -----------------------------
 Every function runs R independent copies of the algorithm at once: estimates carry a leading
-run axis, each time step draws R uniforms, and the only Python loop is over time steps.
+run axis, each time step draws fresh uniforms for all R runs from the one generator, and the
+only Python loop is over time steps.
 
 Step sizes and exploration rates are *schedules* of a visit count: the entry being updated
 (``V[t, s]``, a quantile vector at (t, s), or ``Q[t, s, a]``; without t in the discounted
@@ -42,14 +43,14 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass
-from statistics import NormalDist
-
 import numpy as np
 
+from .discounted import policy_evaluation, policy_iteration
 from .distribution import QUANTILE_TOL
 from .dp import backward_induction, evaluate, state_marginals
 from .laws import return_distribution_table
 from .mdp import FiniteMDP
+from .montecarlo import clt_halfwidth
 from .policies import as_randomized, uniform_policy
 from .simulate import RowSampler, inverse_cdf_table
 
@@ -132,7 +133,10 @@ class PolynomialSchedule:
 def _as_schedule(schedule, what: str, positive: bool):
     """A function counts -> rates; plain numbers become constant schedules, callables are checked."""
     if isinstance(schedule, (numbers.Real, np.floating, np.integer)) and not isinstance(schedule, bool):
-        schedule = ConstantSchedule(float(schedule))
+        value = _real(schedule, what)
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"{what} must lie in [0, 1], got {value!r}")
+        schedule = ConstantSchedule(value)
     if isinstance(schedule, ConstantSchedule) and positive and schedule.value == 0.0:
         raise ValueError(f"{what} must be positive, got the constant 0")
     if isinstance(schedule, (ConstantSchedule, PolynomialSchedule)):
@@ -197,7 +201,7 @@ class LearningCurve:
         if R < 2:
             raise ValueError("a confidence band needs at least 2 runs")
         mean = self.errors.mean(axis=0)
-        half = NormalDist().inv_cdf((1.0 + level) / 2.0) * self.errors.std(axis=0, ddof=1) / math.sqrt(R)
+        half = clt_halfwidth(self.errors.std(axis=0, ddof=1), R, level)
         return mean, mean - half, mean + half
 
 
@@ -325,6 +329,11 @@ def _rng(rng) -> np.random.Generator:
     return np.random.default_rng(int(rng))
 
 
+def _constant_in_time(arr: np.ndarray) -> bool:
+    """Whether an (H, ...) array is the same at every time (a broadcast view always is)."""
+    return arr.strides[0] == 0 or bool(np.array_equal(arr, np.broadcast_to(arr[0], arr.shape)))
+
+
 def _gamma(mdp: FiniteMDP, gamma) -> float:
     """Check the discount; a discounted setting needs a stationary MDP."""
     gamma = _real(gamma, "gamma")
@@ -334,9 +343,9 @@ def _gamma(mdp: FiniteMDP, gamma) -> float:
         if not mdp.stationary:
             raise ValueError("a discounted setting (gamma < 1) needs a stationary MDP; "
                              "this one has a time-dependent kernel")
-        if not np.array_equal(mdp.r, np.broadcast_to(mdp.r[0], mdp.r.shape)):
+        if not _constant_in_time(mdp.r):
             raise ValueError("a discounted setting (gamma < 1) needs time-independent rewards")
-        if not np.array_equal(mdp.allowed, np.broadcast_to(mdp.allowed[0], mdp.allowed.shape)):
+        if not _constant_in_time(mdp.allowed):
             raise ValueError("a discounted setting (gamma < 1) needs time-independent admissible actions")
     return gamma
 
@@ -345,7 +354,7 @@ def _policy(mdp: FiniteMDP, policy, discounted: bool) -> np.ndarray:
     """Action probabilities (H, S, A), or (1, S, A) for a discounted stream."""
     pi = as_randomized(mdp, policy)
     if discounted:
-        if not np.array_equal(pi, np.broadcast_to(pi[0], pi.shape)):
+        if not _constant_in_time(pi):
             raise ValueError("a discounted setting (gamma < 1) needs a stationary policy, "
                              "the same at every time")
         return np.ascontiguousarray(pi[:1])
@@ -402,31 +411,15 @@ def _weighted_rms(diff: np.ndarray, weights: np.ndarray) -> np.ndarray:
 
 
 def _discounted_values(P0: np.ndarray, r0: np.ndarray, pi: np.ndarray, gamma: float) -> np.ndarray:
-    """Values ``(I - gamma P_pi)^{-1} r_pi`` of stationary policies pi (..., S, A), shape (..., S)."""
+    """Values ``(I - gamma P_pi)^{-1} r_pi`` of many stationary policies pi (..., S, A), shape (..., S).
+
+    The batched form of :func:`course.discounted.policy_evaluation`, to score the greedy policies of
+    all runs at once.
+    """
     S = P0.shape[0]
     P_pi = np.einsum("...sa,sak->...sk", pi, P0)
     r_pi = np.einsum("...sa,sa->...s", pi, r0)
     return np.linalg.solve(np.eye(S) - gamma * P_pi, r_pi[..., None])[..., 0]
-
-
-def _discounted_optimal_q(mdp: FiniteMDP, gamma: float) -> np.ndarray:
-    """Optimal Q (S, A) of the stationary discounted MDP by policy iteration (exact linear solves)."""
-    S, A = mdp.n_states, mdp.n_actions
-    P0, r0, allowed = mdp.P[0], mdp.expected_reward[0], mdp.allowed[0]
-    penalty = np.where(allowed, 0.0, -np.inf)
-    policy = np.argmax(allowed, axis=1)
-    scale = np.abs(r0).max() / (1.0 - gamma) + 1.0
-    for _ in range(10 * S * A + 10):  # policy iteration stops after finitely many improvements
-        pi = np.zeros((S, A))
-        pi[np.arange(S), policy] = 1.0
-        V = _discounted_values(P0, r0, pi, gamma)
-        Q = r0 + gamma * (P0.reshape(S * A, S) @ V).reshape(S, A) + penalty
-        current = Q[np.arange(S), policy]
-        better = Q.max(axis=1) > current + 1e-12 * scale
-        if not better.any():
-            return Q
-        policy = np.where(better, Q.argmax(axis=1), policy)
-    raise RuntimeError("policy iteration did not stabilize")  # pragma: no cover
 
 
 # ------------------------------------------------------------------- generative model
@@ -477,19 +470,22 @@ class _MarkovActions:
         return self.samplers[t].draw(s, rng.random(s.shape[0]))
 
 
-def _epsilon_greedy(q: np.ndarray, allowed: np.ndarray, eps: np.ndarray, rng: np.random.Generator):
-    """Epsilon-greedy actions (R,) for Q-rows q (R, A) with admissible masks (R, A).
+def _epsilon_greedy(q: np.ndarray, allowed, eps: np.ndarray, rng: np.random.Generator):
+    """Epsilon-greedy actions (R,) for Q-rows q (R, A) with admissible masks (R, A) (None: all).
 
     With probability eps an admissible action uniformly at random, otherwise a greedy one,
     ties broken uniformly at random.
     """
     R = q.shape[0]
     u = rng.random((2, R))
-    masked = np.where(allowed, q, -np.inf)
-    greedy = masked == masked.max(axis=1, keepdims=True)
-    candidates = np.where((u[0] < eps)[:, None], allowed, greedy)
+    if allowed is not None:
+        q = np.where(allowed, q, -np.inf)
+    candidates = q == q.max(axis=1, keepdims=True)
+    explore = u[0] < eps
+    candidates[explore] = True if allowed is None else allowed[explore]
     cum = np.cumsum(candidates, axis=1)
-    pick = np.minimum((u[1] * cum[:, -1]).astype(np.int64), cum[:, -1] - 1)
+    count = cum[:, -1]
+    pick = np.minimum((u[1] * count).astype(np.int64), count - 1)
     return np.argmax(cum > pick[:, None], axis=1)
 
 
@@ -501,6 +497,21 @@ def _layout(mdp: FiniteMDP, gamma: float):
     if gamma < 1.0:
         return True, 1, 1, (lambda t: 0), (lambda t: 0)
     return False, mdp.horizon + 1, mdp.horizon, (lambda t: t), (lambda t: t + 1)
+
+
+class _Offsets:
+    """Flat offsets of the entries (run, row, state) of C-contiguous tables shaped (R, rows, S, ...).
+
+    One flat gather ``table.reshape(R * rows * S, -1)[offsets]`` is much cheaper than indexing
+    with three arrays, and the time loop does little else.
+    """
+
+    def __init__(self, R: int, rows: int, S: int):
+        self.base = np.arange(R, dtype=np.int64) * (rows * S)
+        self.S = S
+
+    def __call__(self, i: int, s: np.ndarray) -> np.ndarray:
+        return self.base + (i * self.S + s)
 
 
 def _visits(counts: np.ndarray, learned: int, discounted: bool) -> np.ndarray:
@@ -560,17 +571,14 @@ def td0(mdp: FiniteMDP, policy, episodes: int, rng, runs: int = 1,
     pi = _policy(mdp, policy, discounted)
     points = _checkpoints(checkpoints, episodes)
     H, S = mdp.horizon, mdp.n_states
-    if discounted:
-        exact = _discounted_values(mdp.P[0], mdp.expected_reward[0], pi[0], gamma)
-    else:
-        exact = evaluate(mdp, policy)
+    exact = policy_evaluation(mdp, pi[0], gamma) if discounted else evaluate(mdp, policy)
     weights = _weights(mdp, pi, gamma, discounted, pairs=False)
     exact_rows = exact[None] if discounted else exact
     V = np.zeros((R, rows, S))
     V[:, :learned] = _real(initial_value, "initial_value")
     visits = np.zeros((R, rows, S), dtype=np.int64)
-    model, act = _Model(mdp, 1 if discounted else H), _MarkovActions(pi)
-    runs_idx = np.arange(R)
+    model, act, at = _Model(mdp, 1 if discounted else H), _MarkovActions(pi), _Offsets(R, rows, S)
+    V_flat, visits_flat = V.reshape(-1), visits.reshape(-1)
 
     def error():
         return _weighted_rms(V - exact_rows, weights)
@@ -586,11 +594,11 @@ def td0(mdp: FiniteMDP, policy, episodes: int, rng, runs: int = 1,
             tt = 0 if discounted else t
             a = act(tt, s, rng)
             s2, rew = model.step(tt, s, a, rng)
-            i, j = row(t), nxt(t)
-            visits[runs_idx, i, s] += 1
-            alpha = step(visits[runs_idx, i, s])
-            target = rew + gamma * V[runs_idx, j, s2]
-            V[runs_idx, i, s] += alpha * (target - V[runs_idx, i, s])
+            here = at(row(t), s)
+            visits_flat[here] += 1
+            alpha = step(visits_flat[here])
+            current = V_flat[here]
+            V_flat[here] = current + alpha * (rew + gamma * V_flat[at(nxt(t), s2)] - current)
             s = s2
         if episode == points[k]:
             errors[:, k] = error()
@@ -608,8 +616,8 @@ def _optimal(mdp: FiniteMDP, gamma: float, discounted: bool):
     uniform = uniform_policy(mdp)
     weights = _weights(mdp, uniform[:1] if discounted else uniform, gamma, discounted, pairs=True)
     if discounted:
-        Q = _discounted_optimal_q(mdp, gamma)
-        return Q, float(mdp.mu @ Q.max(axis=1)), weights
+        sol = policy_iteration(mdp, gamma)
+        return np.array(sol.Q), sol.value, weights
     sol = backward_induction(mdp)
     return np.array(sol.Q), sol.value, weights
 
@@ -649,13 +657,18 @@ def _control(mdp, episodes, rng, runs, step_size, epsilon, gamma, checkpoints, i
     Q[:, :learned] = _real(initial_q, "initial_q")
     state_visits = np.zeros((R, rows, S), dtype=np.int64)
     pair_visits = np.zeros((R, rows, S, A), dtype=np.int64)
-    model = _Model(mdp, 1 if discounted else H)
-    runs_idx = np.arange(R)
+    model, at = _Model(mdp, 1 if discounted else H), _Offsets(R, rows, S)
+    Q_rows, Q_flat = Q.reshape(-1, A), Q.reshape(-1)
+    state_flat, pair_flat = state_visits.reshape(-1), pair_visits.reshape(-1)
+    allowed_rows, penalty_rows = allowed.reshape(-1, A), penalty.reshape(-1, A)
+    masked = not allowed.all()
 
     def choose(i, s):
-        state_visits[runs_idx, i, s] += 1
-        eps = explore(state_visits[runs_idx, i, s])
-        return _epsilon_greedy(Q[runs_idx, i, s], allowed[i][s], eps, rng)
+        """Epsilon-greedy actions (R,) at row i in states s (R,)."""
+        here = at(i, s)
+        state_flat[here] += 1
+        eps = explore(state_flat[here])
+        return _epsilon_greedy(Q_rows[here], allowed_rows[i * S + s] if masked else None, eps, rng)
 
     def record(k):
         errors[:, k] = _weighted_rms(Q - exact_rows, weights)
@@ -683,13 +696,16 @@ def _control(mdp, episodes, rng, runs, step_size, epsilon, gamma, checkpoints, i
                     a2, follow = None, 0.0
                 else:
                     a2 = choose(j, s2)
-                    follow = Q[runs_idx, j, s2, a2]
+                    follow = Q_flat[at(j, s2) * A + a2]
+            elif masked:
+                follow = (Q_rows[at(j, s2)] + penalty_rows[j * S + s2]).max(axis=1)
             else:
-                follow = (Q[runs_idx, j, s2] + penalty[j][s2]).max(axis=1)
-            pair_visits[runs_idx, i, s, a] += 1
-            alpha = step(pair_visits[runs_idx, i, s, a])
-            current = Q[runs_idx, i, s, a]
-            Q[runs_idx, i, s, a] = current + alpha * (rew + gamma * follow - current)
+                follow = Q_rows[at(j, s2)].max(axis=1)
+            pair = at(i, s) * A + a
+            pair_flat[pair] += 1
+            alpha = step(pair_flat[pair])
+            current = Q_flat[pair]
+            Q_flat[pair] = current + alpha * (rew + gamma * follow - current)
             s = s2
             if on_policy:
                 a = a2
@@ -805,8 +821,8 @@ def quantile_td(mdp: FiniteMDP, policy, episodes: int, rng, n_quantiles: int, ru
 
     This is a stochastic (sub)gradient step on the loss ``E[(tau - 1{Z < theta})(Z - theta)]``,
     the newsvendor objective of Proposition 1.2 with ``tau = g/(g + l)``, whose minimizers are
-    the tau-quantiles of Z.  In finite horizon the last row learns the quantiles of the last
-    reward exactly; each earlier row learns the quantiles of a mixture of the n-point
+    the tau-quantiles of Z.  In finite horizon the last row converges to the quantiles of the
+    last reward; each earlier row learns the quantiles of a mixture of the n-point
     approximations of the next row, so the estimates approach the exact quantiles
     ``F^{-1}(tau_i)`` of the reward-to-go law when each level ``tau_i`` stays away from the jumps
     of the CDFs (then the n-point approximation error does not move the quantile).
@@ -852,8 +868,8 @@ def quantile_td(mdp: FiniteMDP, policy, episodes: int, rng, n_quantiles: int, ru
     theta = np.zeros((R, rows, S, n))
     theta[:, :learned] = _real(initial_value, "initial_value")
     visits = np.zeros((R, rows, S), dtype=np.int64)
-    model, act = _Model(mdp, 1 if discounted else H), _MarkovActions(pi)
-    runs_idx = np.arange(R)
+    model, act, at = _Model(mdp, 1 if discounted else H), _MarkovActions(pi), _Offsets(R, rows, S)
+    theta_rows, visits_flat = theta.reshape(-1, n), visits.reshape(-1)
     exact = errors = None
     if not discounted:
         exact = _exact_quantiles(mdp, pi, taus)
@@ -874,13 +890,13 @@ def quantile_td(mdp: FiniteMDP, policy, episodes: int, rng, n_quantiles: int, ru
             tt = 0 if discounted else t
             a = act(tt, s, rng)
             s2, rew = model.step(tt, s, a, rng)
-            i, j = row(t), nxt(t)
-            visits[runs_idx, i, s] += 1
-            alpha = step(visits[runs_idx, i, s])
-            targets = rew[:, None] + gamma * theta[runs_idx, j, s2]           # (R, n)
-            current = theta[runs_idx, i, s]                                    # (R, n)
+            here = at(row(t), s)
+            visits_flat[here] += 1
+            alpha = step(visits_flat[here])
+            targets = rew[:, None] + gamma * theta_rows[at(nxt(t), s2)]        # (R, n)
+            current = theta_rows[here]                                         # (R, n)
             below = (targets[:, None, :] < current[:, :, None]).mean(axis=2)   # (R, n)
-            theta[runs_idx, i, s] = current + alpha[:, None] * (taus[::-1] - below)
+            theta_rows[here] = current + alpha[:, None] * (taus - below)
             s = s2
         if episode == points[k]:
             record(k)

@@ -20,11 +20,9 @@ from __future__ import annotations
 
 import argparse
 import copy
-import os
 import pprint
 import re
 import sys
-import tempfile
 import textwrap
 from pathlib import Path
 
@@ -32,6 +30,7 @@ import nbformat
 from nbformat import v4
 
 from grader.authoring import Session, grader_metadata, load_session, mask_magics, solution_blocks
+from grader.report import write_atomically
 
 SETUP_CELL_ID = "self-check-setup"
 KEPT_CELL_METADATA = ("tags", "slideshow", "jupyter", "editable", "deletable")
@@ -161,18 +160,6 @@ def render(session: Session) -> str:
     return text if text.endswith("\n") else text + "\n"
 
 
-def _write_atomically(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(text.encode("utf-8"))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _same_file(a: Path, b: Path) -> bool:
     return a.resolve() == b.resolve()
 
@@ -193,7 +180,7 @@ def assign(source_path: str | Path, out_path: str | Path) -> Path:
     source_path, out_path = Path(source_path), Path(out_path)
     if out_path.exists() and _same_file(source_path, out_path):
         raise ValueError(f"refusing to overwrite the source {source_path} with its student version")
-    _write_atomically(out_path, render(load_session(source_path)))
+    write_atomically(out_path, render(load_session(source_path)))
     return out_path
 
 

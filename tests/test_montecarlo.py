@@ -21,7 +21,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bruteforce import random_mdp, random_policy, trajectories
+from bruteforce import random_policy, trajectories
 from course import montecarlo as mc
 from course.dp import evaluate
 from course.examples.windy_hike import child_policy, mother_policy, windy_hike

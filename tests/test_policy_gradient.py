@@ -11,7 +11,7 @@ from course.laws import return_distribution
 from course.mdp import FiniteMDP
 from course.policy_gradient import (AscentResult, GradientEstimate, cvar_gradient, exact_cvar_gradient,
                                     exact_gradient, expected_utility_gradient, gradient_ascent, policy_cvar,
-                                    policy_value, reinforce_gradient, softmax_policy)
+                                    reinforce_gradient, softmax_policy)
 
 
 def mean_return(mdp, theta):

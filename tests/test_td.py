@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from bruteforce import random_policy
 from course.dp import evaluate, state_marginals
 from course.examples import riverswim
 from course.laws import return_distribution
@@ -44,19 +45,20 @@ def dense_mdp(seed, S=3, A=2, H=3, stationary=False, allowed=None, mu=None):
     return FiniteMDP(P, r, mu, allowed=allowed, horizon=H)
 
 
-def assert_within_standard_errors(estimate, exact, visits, sigma, step=None, min_visits=30):
+def assert_within_standard_errors(estimate, exact, visits, sigma, step=None, min_visits=30,
+                                  min_fraction=0.5):
     """Check each run and the average of the runs against the yardstick of the module docstring.
 
     Each run: ``|estimate - exact| <= Z_TOL * sigma * sqrt(max(1/n, step(n)))`` on the entries
     with n >= min_visits updates (``step`` is the schedule used, None for 1/n).  The average of the
     R independent runs: the same with the yardstick divided by sqrt(R), on the entries every run
-    visited enough.
+    visited enough.  At least ``min_fraction`` of the entries must be checked.
     """
     estimate, visits = np.asarray(estimate), np.asarray(visits)
     exact = np.broadcast_to(exact, estimate.shape)
     sigma = np.broadcast_to(sigma, estimate.shape)
     ok = visits >= min_visits
-    assert ok.mean() > 0.5, "too few entries were visited for the test to mean anything"
+    assert ok.mean() >= min_fraction, "too few entries were visited for the test to mean anything"
     n = np.maximum(visits, 1).astype(float)
     rate = 1.0 / n if step is None else np.maximum(1.0 / n, step(n))
     yardstick = sigma * np.sqrt(rate)
@@ -126,6 +128,9 @@ def test_epsilon_greedy_has_the_stated_law():
     # ties are broken uniformly among the greedy actions
     a = _epsilon_greedy(np.zeros((n, 3)), np.ones((n, 3), dtype=bool), np.zeros(n), rng)
     np.testing.assert_allclose(np.bincount(a, minlength=3) / n, np.full(3, 1 / 3), atol=bound)
+    # without a mask (every action admissible), eps = 1 is uniform exploration
+    a = _epsilon_greedy(q, None, np.ones(n), rng)
+    np.testing.assert_allclose(np.bincount(a, minlength=3) / n, np.full(3, 1 / 3), atol=bound)
 
 
 # ----------------------------------------------------------------------------------- TD(0)
@@ -141,6 +146,23 @@ def test_td0_finite_horizon_converges_to_evaluate():
     assert_within_standard_errors(res.V[:, :3], exact[:3], res.visits, popoviciu_sigma(mdp)[:, None])
     # every episode updates one entry per time: the counts add up
     np.testing.assert_array_equal(res.visits.sum(axis=2), 2000)
+
+
+def test_td0_and_q_learning_on_the_tiny_variants(tiny_mdp):
+    # time-dependent or stationary kernels, rewards with or without the next state, masks
+    policy = random_policy(np.random.default_rng(8), tiny_mdp)
+    H = tiny_mdp.horizon
+    sigma = popoviciu_sigma(tiny_mdp)
+    ev = td0(tiny_mdp, policy, 1500, rng=40, runs=4, step_size=PolynomialSchedule(1.0))
+    assert_within_standard_errors(ev.V[:, :H], evaluate(tiny_mdp, policy)[:H], ev.visits, sigma[:, None],
+                                  min_fraction=0.3)
+    ctl = q_learning(tiny_mdp, 1500, rng=41, runs=4, epsilon=1.0, step_size=PolynomialSchedule(1.0))
+    Q_star = backward_induction_loop(tiny_mdp)
+    allowed = np.asarray(tiny_mdp.allowed)
+    assert (np.isneginf(ctl.Q) == ~allowed).all()
+    ok = np.broadcast_to(allowed, ctl.Q.shape)
+    assert_within_standard_errors(np.where(ok, ctl.Q, 0.0), np.where(allowed, Q_star, 0.0),
+                                  np.where(ok, ctl.visits, 0), sigma[:, None, None], min_fraction=0.3)
 
 
 def test_td0_on_riverswim_converges_to_evaluate():
@@ -405,8 +427,10 @@ def test_bad_inputs_raise_value_errors():
         td0(mdp, policy, 5, rng=0, step_size=0.0)
     with pytest.raises(ValueError, match=r"step_size returned the rate 2.0, outside \(0, 1\]"):
         td0(mdp, policy, 5, rng=0, step_size=lambda n: 2.0 * np.ones(n.shape))
-    with pytest.raises(ValueError, match=r"in \[0, 1\]"):
+    with pytest.raises(ValueError, match=r"epsilon must lie in \[0, 1\], got -0.1"):
         q_learning(mdp, 5, rng=0, epsilon=-0.1)
+    with pytest.raises(ValueError, match=r"step_size must lie in \[0, 1\], got 1.5"):
+        sarsa(mdp, 5, rng=0, step_size=1.5)
     with pytest.raises(ValueError, match="epsilon must be a number, a schedule or a callable"):
         sarsa(mdp, 5, rng=0, epsilon="greedy")
     with pytest.raises(ValueError, match="n_quantiles must be a positive integer"):

@@ -13,7 +13,8 @@ Three figures for the same ``--copies`` notebooks (copies of a session's solutio
 
 Printed: total and per-notebook seconds, grading per notebook relative to bare execution
 (target at most 1.25 with one job) and the throughput of two jobs relative to one (target at
-least 1.7 on a two-core machine). The reference answers are computed once beforehand (they
+least 1.7 on a two-core machine), and how much parallelism the machine offers at the time
+(two CPU-bound processes against one). The reference answers are computed once beforehand (they
 are cached by the grader and would be shared by every batch of the session). With
 ``--repeat R`` the three runs are repeated R times, interleaved, and the best of each kept.
 """
@@ -53,6 +54,22 @@ def bare(paths: list[Path]) -> float:
     if done.returncode != 0:
         raise SystemExit(f"bare execution failed:\n{done.stderr[-2000:]}")
     return elapsed
+
+
+def parallelism() -> float:
+    """Throughput of two CPU-bound processes at once relative to one (2.0 on two idle cores).
+
+    Printed next to the figures: other work on the machine caps what ``--jobs 2`` can gain.
+    """
+    burn = [sys.executable, "-c", "s = 0\nfor i in range(15_000_000):\n    s += i"]
+
+    def run(n: int) -> float:
+        start = time.perf_counter()
+        for process in [subprocess.Popen(burn) for _ in range(n)]:
+            process.wait()
+        return time.perf_counter() - start
+
+    return 2 * run(1) / run(2)
 
 
 def grade(session_dir: Path, key: str, submissions: Path, out: Path, jobs: int) -> float:
@@ -95,6 +112,7 @@ def main() -> None:
         grade(solutions, session.session_id, empty, root / "warm", 1)  # caches the reference
 
         t_bare = t_one = t_two = float("inf")
+        spare = parallelism()
         for _ in range(max(1, args.repeat)):
             t_bare = min(t_bare, bare(paths))
             t_one = min(t_one, grade(solutions, session.session_id, submissions, root / "out1", 1))
@@ -112,6 +130,7 @@ def main() -> None:
           "   (target <= 1.25 x bare)")
     print(f"{'grade --jobs 2':28}{t_two:9.2f}{t_two / n:16.3f}{t_two / t_bare:8.2f}")
     print(f"throughput of --jobs 2 over --jobs 1: {t_one / t_two:.2f} x   (target >= 1.7 x)")
+    print(f"(two CPU-bound processes on this machine right now: {spare:.2f} x the throughput of one)")
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import matplotlib
+import matplotlib.pyplot as plt
 import nbformat
 import numpy as np
 import pytest
@@ -124,3 +125,4 @@ def test_widget_callbacks_change_the_figure(source):
             assert _artist_data(ui.figure) != before or getattr(ui.view, "value", None) != image_before, \
                 f"moving slider {name!r} changed nothing in the figure"
             widget.value = start
+    plt.close("all")

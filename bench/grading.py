@@ -31,6 +31,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # this checkout's grader, whatever the installed one
 DEFAULT_SOURCE = REPO / "tests" / "fixtures" / "session" / "solutions" / "fixture.ipynb"
 
 
@@ -77,7 +78,7 @@ def grade(session_dir: Path, key: str, submissions: Path, out: Path, jobs: int) 
     command = [sys.executable, "-m", "grader", "grade", key, str(submissions), "--out", str(out),
                "--jobs", str(jobs), "--force", "--solutions", str(session_dir)]
     start = time.perf_counter()
-    done = subprocess.run(command, capture_output=True, text=True)
+    done = subprocess.run(command, capture_output=True, text=True, cwd=REPO)
     elapsed = time.perf_counter() - start
     if done.returncode != 0:
         raise SystemExit(f"grading failed ({done.returncode}):\n{done.stderr[-2000:]}")

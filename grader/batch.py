@@ -117,6 +117,22 @@ def default_cache_dir(session) -> Path:
     return Path(session.path).resolve().parent.parent / ".grader-cache"
 
 
+def library_fingerprint() -> str:
+    """Hash of the ``course`` library's sources: the reference answers are computed with it.
+
+    A change of the library (a new random stream, a fixed bug) changes the key, so cached
+    reference answers are recomputed rather than silently reused.
+    """
+    import course
+
+    digest = hashlib.sha256()
+    root = Path(course.__file__).resolve().parent
+    for path in sorted(root.rglob("*.py")):
+        digest.update(str(path.relative_to(root)).encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
 def reference_answers(session, settings: Settings, cache_dir=None, workroot=None) -> tuple[dict, str]:
     """The reference answers of ``session`` and their key, computed once and cached.
 
@@ -132,7 +148,7 @@ def reference_answers(session, settings: Settings, cache_dir=None, workroot=None
     from grader import compare, extract
 
     key = _digest(RESULT_SCHEMA, session.source_hash, extract.extraction_fingerprint(),
-                  settings.fingerprint())
+                  settings.fingerprint(), library_fingerprint())
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir(session)
     path = cache / f"reference-{session.session_id}-{key[:24]}.json"
     cached = _read_json(path)

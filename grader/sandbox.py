@@ -224,6 +224,22 @@ def _make_user_namespace() -> int:
         child.stdout.close()
 
 
+def _sweep_stale_links(base: str) -> None:
+    """Remove the link folders of jails whose grader was killed (their work folder is gone)."""
+    try:
+        entries = [e for e in os.scandir(base) if e.name.startswith("gk-")]
+    except OSError:
+        return
+    for entry in entries:
+        try:
+            link = os.path.join(entry.path, "w")
+            if (entry.is_dir(follow_symlinks=False) and entry.stat().st_uid == os.geteuid()
+                    and os.path.islink(link) and not os.path.exists(link)):
+                shutil.rmtree(entry.path, ignore_errors=True)
+        except OSError:
+            continue
+
+
 class Jail:
     """The launch recipe of one kernel: command prefix, environment, limits, folders.
 
@@ -263,6 +279,7 @@ class Jail:
         self.token = secrets.token_hex(16)
         self._userns_fd: int | None = None
         base = "/tmp" if os.access("/tmp", os.W_OK) else tempfile.gettempdir()
+        _sweep_stale_links(base)
         self._link_dir = tempfile.mkdtemp(prefix="gk-", dir=base)
         self.path = os.path.join(self._link_dir, "w")
         os.symlink(self.workdir, self.path)

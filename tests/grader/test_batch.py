@@ -20,7 +20,8 @@ import pytest
 
 from grader import authoring, batch, cli, report, run, sandbox
 
-FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "session"
+REPO = Path(__file__).resolve().parents[2]
+FIXTURE = REPO / "tests" / "fixtures" / "session"
 LEVEL = "bwrap" if sandbox.bwrap_usable() else "none"
 #: Hidden inputs of the fixture's function questions and a reference value (q1 = 91/6):
 #: none may appear in any report.
@@ -146,6 +147,20 @@ def test_a_rerun_grades_only_new_or_changed_submissions(session, tmp_path, monke
     assert len(calls) == 5
 
 
+def test_a_library_change_recomputes_the_reference_and_regrades(session, tmp_path, monkeypatch):
+    folder = tmp_path / "submissions"
+    folder.mkdir()
+    write(folder, "ann", filled())
+    grade(session, folder, tmp_path / "out", tmp_path / "cache")
+    calls = []
+    real = run.execute
+    monkeypatch.setattr(run, "execute", lambda *a, **k: calls.append(1) or real(*a, **k))
+    monkeypatch.setattr(batch, "library_fingerprint", lambda: "another version of course/")
+    rows = grade(session, folder, tmp_path / "out", tmp_path / "cache")
+    assert len(calls) == 2  # the reference (solution) and ann, both run again
+    assert [r["total"] for r in rows] == [10]
+
+
 def _alive_with(marker: str) -> list[int]:
     found = []
     for entry in os.listdir("/proc"):
@@ -174,10 +189,10 @@ def test_kill_9_in_mid_batch_then_rerun_gives_the_same_grades(tmp_path):
                 "--jobs", "2", "--timeout", "10", "--sandbox", LEVEL, "--solutions", str(solutions)]
 
     clean = subprocess.run(command(tmp_path / "clean"), env=env, capture_output=True, text=True,
-                           timeout=300)
+                           timeout=300, cwd=REPO)
     assert clean.returncode == 0, clean.stderr
     batch_run = subprocess.Popen(command(tmp_path / "killed"), env=env, stdout=subprocess.DEVNULL,
-                                 stderr=subprocess.DEVNULL)
+                                 stderr=subprocess.DEVNULL, cwd=REPO)
     results = tmp_path / "killed" / "results"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and len(list(results.glob("*.json"))) < 2:
@@ -192,7 +207,7 @@ def test_kill_9_in_mid_batch_then_rerun_gives_the_same_grades(tmp_path):
         time.sleep(0.1)
     assert _alive_with(marker) == []  # workers and jailed kernels died with the batch
     rerun = subprocess.run(command(tmp_path / "killed"), env=env, capture_output=True, text=True,
-                           timeout=300)
+                           timeout=300, cwd=REPO)
     assert rerun.returncode == 0, rerun.stderr
     assert (tmp_path / "killed" / "grades.csv").read_text() == (tmp_path / "clean" / "grades.csv").read_text()
     assert "3 of 3" not in (tmp_path / "clean" / "grades.csv").read_text()

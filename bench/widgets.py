@@ -13,6 +13,8 @@ release and is reported, not held to the target).
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import sys
 import time
@@ -39,9 +41,10 @@ def run_notebook(path: Path) -> dict:
     cwd = os.getcwd()
     os.chdir(ROOT / "notebooks")
     try:
-        for cell in nb.cells:
-            if cell.cell_type == "code" and not cell.source.lstrip().startswith(("%", "!")):
-                exec(compile(cell.source, f"{path.name}", "exec"), namespace)
+        with contextlib.redirect_stdout(io.StringIO()):  # the notebook's own prints are not the bench's
+            for cell in nb.cells:
+                if cell.cell_type == "code" and not cell.source.lstrip().startswith(("%", "!")):
+                    exec(compile(cell.source, f"{path.name}", "exec"), namespace)
     finally:
         os.chdir(cwd)
     return namespace

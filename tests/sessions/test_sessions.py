@@ -126,3 +126,36 @@ def test_widget_callbacks_change_the_figure(source):
                 f"moving slider {name!r} changed nothing in the figure"
             widget.value = start
     plt.close("all")
+
+
+@pytest.mark.parametrize("source", SOURCES, ids=IDS)
+def test_student_notebook_holds_no_solution_nor_hidden_input(source):
+    """Neither the hidden calls nor a line of any solution block reaches the student's notebook."""
+    from grader.authoring import grader_metadata, load_session, solution_blocks
+
+    session = load_session(source)
+    student_text = (ROOT / "notebooks" / source.name).read_text(encoding="utf-8")
+    student = nbformat.reads(student_text, as_version=4)
+    student_sources = "\n".join(cell.source for cell in student.cells)
+    for question in session.questions:
+        if question.hidden_calls:
+            for line in question.hidden_calls.splitlines():
+                if len(line.strip()) > 12:
+                    assert line.strip() not in student_sources, (question.id, line)
+    # a solution line that the source also has outside its solution blocks is public anyway
+    solution_lines, public_lines = set(), set()
+    for cell in session.notebook.cells:
+        if cell.cell_type != "code" or (grader_metadata(cell) or {}).get("hidden_for"):
+            continue
+        lines = [line.strip() for line in cell.source.splitlines()]
+        meta = grader_metadata(cell) or {}
+        value_name = meta.get("name") if meta.get("kind") == "value" else None
+        inside = set()
+        for block in solution_blocks(cell.source, value_name=value_name):
+            inside.update(range(block.begin, block.end + 1))
+        for i, line in enumerate(lines):
+            (solution_lines if i in inside else public_lines).add(line)
+    secret = {line for line in solution_lines - public_lines if len(line) > 20 and not line.startswith("#")}
+    assert secret, f"{source.name}: no solution line to look for"
+    leaked = sorted(line for line in secret if line in student_sources)
+    assert not leaked, (source.name, leaked)

@@ -150,13 +150,23 @@ def running_as_root() -> bool:
 # --------------------------------------------------------------------------- jail layout
 
 def _package_dir(name: str) -> Path | None:
-    """Folder of the installed package ``name`` (wherever an editable install points)."""
+    """Folder of the installed package ``name`` (wherever an editable install points).
+
+    Only a regular package (a folder with ``__init__.py``) counts: a folder of the same name
+    elsewhere on ``sys.path`` (a test folder, say) can make ``name`` a namespace package whose
+    first portion is not the package.  The grader's own folder is the one holding this file.
+    """
     import importlib.util
 
+    if name == __package__:
+        return Path(__file__).resolve().parent
     spec = importlib.util.find_spec(name)
     if spec is None or not spec.submodule_search_locations:
         return None
-    return Path(next(iter(spec.submodule_search_locations))).resolve()
+    for location in spec.submodule_search_locations:
+        if (Path(location) / "__init__.py").is_file():
+            return Path(location).resolve()
+    return None
 
 
 def repository_root() -> Path | None:

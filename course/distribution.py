@@ -22,7 +22,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["Distribution", "MERGE_RTOL", "PROB_SUM_TOL", "QUANTILE_TOL"]
+__all__ = ["Distribution", "MERGE_RTOL", "PROB_SUM_TOL", "QUANTILE_TOL", "merge_close_values"]
 
 #: Relative merge tolerance: atoms closer than ``MERGE_RTOL * max(1, max |atom|)`` are merged.
 MERGE_RTOL = 1e-9
@@ -42,6 +42,38 @@ _RENORMALIZE_TOL = 1e-14
 
 
 # ------------------------------------------------------------------ input helpers
+
+def merge_close_values(values: np.ndarray, tol: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Group values that agree up to rounding; used wherever returns or partial sums are tabulated.
+
+    Sorted values closer than ``tol`` to their predecessor join its group (gaps chain), and the
+    smallest value of each group represents it.
+
+    Parameters
+    ----------
+    values : ndarray, shape (n,)
+        Nonempty.
+    tol : float, optional
+        Absolute tolerance; by default ``MERGE_RTOL * max(1, max|values|)``.
+
+    Returns
+    -------
+    representatives : ndarray, shape (k,)
+        Increasing.
+    index : ndarray of int, shape (n,)
+        ``representatives[index[i]]`` stands for ``values[i]``.
+    """
+    order = np.argsort(values, kind="stable")
+    ordered = values[order]
+    if tol is None:
+        tol = MERGE_RTOL * max(1.0, abs(float(ordered[0])), abs(float(ordered[-1])))
+    new_group = np.empty(values.size, dtype=bool)
+    new_group[0] = True
+    np.greater(np.diff(ordered), tol, out=new_group[1:])
+    index = np.empty(values.size, dtype=np.int64)
+    index[order] = np.cumsum(new_group) - 1
+    return ordered[new_group], index
+
 
 def _as_vector(x, what: str) -> np.ndarray:
     """A fresh finite float64 vector, or a ValueError naming ``what``."""

@@ -36,7 +36,7 @@ import numbers
 
 import numpy as np
 
-from .distribution import MERGE_RTOL, Distribution
+from .distribution import Distribution, merge_close_values
 from .mdp import FiniteMDP
 from .policies import as_randomized
 
@@ -80,19 +80,6 @@ def _check_real(x, what: str) -> float:
 
 
 # ----------------------------------------------------------------- support and projection
-
-def _merge_support(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sorted support of ``values`` with close values merged, and each value's column in it."""
-    order = np.argsort(values, kind="stable")
-    sorted_values = values[order]
-    tol = MERGE_RTOL * max(1.0, abs(float(sorted_values[0])), abs(float(sorted_values[-1])))
-    new_group = np.empty(values.size, dtype=bool)
-    new_group[0] = True
-    np.greater(np.diff(sorted_values), tol, out=new_group[1:])
-    column = np.empty(values.size, dtype=np.int64)
-    column[order] = np.cumsum(new_group) - 1
-    return sorted_values[new_group], column
-
 
 def project_table(support, probs, grid) -> np.ndarray:
     """Mean-preserving projection of the laws of a table onto a grid (all rows at once).
@@ -180,7 +167,7 @@ def _law_step(mdp: FiniteMDP, t: int, pi_t: np.ndarray, support: np.ndarray, pro
     shifts, row_state, row_shift, B = _transition_groups(mdp, t, pi_t)
     mixed = B @ probs                                       # (n_rows, K)
     K = support.size
-    new_support, column = _merge_support((shifts[:, None] + support[None, :]).reshape(-1))
+    new_support, column = merge_close_values((shifts[:, None] + support[None, :]).reshape(-1))
     K_new = new_support.size
     target = row_state[:, None] * K_new + column.reshape(shifts.size, K)[row_shift]
     new_probs = np.bincount(target.reshape(-1), weights=mixed.reshape(-1), minlength=S * K_new)

@@ -52,7 +52,7 @@ from typing import Callable
 
 import numpy as np
 
-from .distribution import MERGE_RTOL, Distribution
+from .distribution import Distribution, merge_close_values
 from .dp import evaluate, occupation_measures
 from .laws import return_distribution
 from .mdp import FiniteMDP
@@ -203,19 +203,6 @@ def exact_gradient(mdp: FiniteMDP, theta) -> np.ndarray:
     return occupation_measures(mdp, pi) * advantage
 
 
-def _merge_values(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sorted distinct values (closer than MERGE_RTOL times the scale are one) and each value's index."""
-    order = np.argsort(values, kind="stable")
-    v = values[order]
-    tol = MERGE_RTOL * max(1.0, abs(float(v[0])), abs(float(v[-1])))
-    new = np.empty(v.size, dtype=bool)
-    new[0] = True
-    np.greater(np.diff(v), tol, out=new[1:])
-    index = np.empty(values.size, dtype=np.int64)
-    index[order] = np.cumsum(new) - 1
-    return v[new], index
-
-
 def expected_utility_gradient(mdp: FiniteMDP, theta, utility: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
     """Exact gradient of :math:`E_\\mu^{\\pi_\\theta}[u(W_H)]` for a utility u of the return.
 
@@ -266,7 +253,7 @@ def expected_utility_gradient(mdp: FiniteMDP, theta, utility: Callable[[np.ndarr
         P_t = mdp.P[t]
         valid = mdp.allowed[t][:, :, None] & (P_t > 0)   # transitions that can happen, (S, A, S)
         sums = np.asarray(mdp.r[t])[valid][:, None] + support[None, :]
-        support_next, index = _merge_values(sums.ravel())
+        support_next, index = merge_close_values(sums.ravel())
         col = np.zeros((S, A, S, K), dtype=np.int64)
         col[valid] = index.reshape(-1, K)
         flow = (pi[t][:, :, None] * P_t)[..., None] * mass[:, None, None, :]       # (S, A, S, K)

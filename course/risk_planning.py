@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .distribution import merge_close_values
 from .dp import TIE_RTOL, backward_induction
 from .mdp import FiniteMDP
 from .policies import HistoryPolicy, as_randomized
@@ -558,20 +559,12 @@ def _reward_sum_grids(mdp: FiniteMDP, atol: float, max_sums: int):
                              f"(round the rewards to a coarser grid)")
         candidates = mdp.r[t][..., None] + sums[t]  # (S, A, S, n_t)
         values = candidates[valid]  # (m, n_t)
-        flat = values.ravel()
-        order = np.argsort(flat, kind="stable")
-        ordered = flat[order]
-        # sorted values closer than atol to their predecessor join its group; the smallest
-        # value of a group represents it
-        new_group = np.concatenate(([True], np.diff(ordered) > atol))
-        group = np.cumsum(new_group) - 1
-        reps = ordered[new_group]
+        # values closer than atol to their predecessor join its group, the smallest represents it
+        reps, inverse = merge_close_values(values.ravel(), atol)
         if reps.size > max_sums:
             raise ValueError(f"the rewards collected up to time {t + 1} take {reps.size} distinct values, "
                              f"more than max_sums={max_sums}; the augmented state (s, sum of rewards) "
                              f"is too large (round the rewards to a grid to make it finite and small)")
-        inverse = np.empty(ordered.size, dtype=np.int64)
-        inverse[order] = group
         link = np.zeros(candidates.shape, dtype=np.int64)
         link[valid] = inverse.reshape(values.shape)
         sums.append(reps)

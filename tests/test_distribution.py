@@ -723,3 +723,21 @@ def test_repr_is_short():
     assert repr(Distribution([0.0, 2.0], [0.5, 0.5])) == "Distribution(2 atoms, mean 1; {0: 0.5, 2: 0.5})"
     text = repr(Distribution.uniform(np.arange(1000.0)))
     assert len(text) < 200 and "1000 atoms" in text and "..." in text
+
+
+def test_merge_close_values_groups_like_a_plain_loop():
+    from course.distribution import merge_close_values
+
+    rng = np.random.default_rng(7)
+    values = np.concatenate([rng.integers(-5, 6, 200) + rng.choice([0.0, 1e-12, -1e-12, 0.3], 200),
+                             [2.0 + 0.4e-9, 2.0 + 0.8e-9]])  # a chain of gaps below the tolerance
+    reps, index = merge_close_values(values)
+    # independent truth: walk the sorted values once, opening a group at each gap above tol
+    tol = 1e-9 * max(1.0, np.abs(values).max())
+    ordered = sorted(values)
+    groups = [[ordered[0]]]
+    for x in ordered[1:]:
+        (groups[-1].append(x) if x - groups[-1][-1] <= tol else groups.append([x]))
+    np.testing.assert_array_equal(reps, [g[0] for g in groups])
+    for v, i in zip(values, index):
+        assert any(v == x for x in groups[i])

@@ -9,7 +9,10 @@ Three figures for the same ``--copies`` notebooks (copies of a session's solutio
    shutdown);
 2. ``python -m grader grade ... --jobs 1 --force``: the real command line, end to end
    (interpreter start, jail, extraction cell, scoring, result files and reports);
-3. the same with ``--jobs 2``.
+3. the same with ``--jobs 2``;
+4. with ``--cluster``: the same on a Dask ``LocalCluster`` of two worker processes of one
+   thread each (``--scheduler ADDRESS``), the cost of sending the work as JSON to workers
+   instead of a local pool (same machine, same parallelism).
 
 Printed: total and per-notebook seconds, grading per notebook relative to bare execution
 (target at most 1.25 with one job) and the throughput of two jobs relative to one (target at
@@ -22,6 +25,7 @@ are cached by the grader and would be shared by every batch of the session). Wit
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shutil
 import subprocess
@@ -73,10 +77,12 @@ def parallelism() -> float:
     return 2 * run(1) / run(2)
 
 
-def grade(session_dir: Path, key: str, submissions: Path, out: Path, jobs: int) -> float:
+def grade(session_dir: Path, key: str, submissions: Path, out: Path, jobs: int,
+          scheduler: str | None = None) -> float:
     """Seconds for one run of the grading command line (``--force``: everything is graded)."""
+    where = ["--scheduler", scheduler] if scheduler else ["--jobs", str(jobs)]
     command = [sys.executable, "-m", "grader", "grade", key, str(submissions), "--out", str(out),
-               "--jobs", str(jobs), "--force", "--solutions", str(session_dir)]
+               *where, "--force", "--solutions", str(session_dir)]
     start = time.perf_counter()
     done = subprocess.run(command, capture_output=True, text=True, cwd=REPO)
     elapsed = time.perf_counter() - start
@@ -91,6 +97,8 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=1, help="rounds; the best of each is kept")
     parser.add_argument("--session", type=Path, default=DEFAULT_SOURCE,
                         help="a session source notebook (default: the grader's fixture)")
+    parser.add_argument("--cluster", action="store_true",
+                        help="also grade on a local Dask cluster of two one-thread workers")
     args = parser.parse_args()
 
     from grader import authoring, sandbox
@@ -112,14 +120,21 @@ def main() -> None:
         empty.mkdir()
         grade(solutions, session.session_id, empty, root / "warm", 1)  # caches the reference
 
-        t_bare = t_one = t_two = float("inf")
+        t_bare = t_one = t_two = t_dask = float("inf")
         spare = parallelism()
-        for _ in range(max(1, args.repeat)):
-            t_bare = min(t_bare, bare(paths))
-            t_one = min(t_one, grade(solutions, session.session_id, submissions, root / "out1", 1))
-            t_two = min(t_two, grade(solutions, session.session_id, submissions, root / "out2", 2))
+        with contextlib.ExitStack() as stack:
+            address = stack.enter_context(local_cluster()) if args.cluster else None
+            for _ in range(max(1, args.repeat)):
+                t_bare = min(t_bare, bare(paths))
+                t_one = min(t_one, grade(solutions, session.session_id, submissions, root / "out1", 1))
+                t_two = min(t_two, grade(solutions, session.session_id, submissions, root / "out2", 2))
+                if address:
+                    t_dask = min(t_dask, grade(solutions, session.session_id, submissions,
+                                               root / "out3", 2, address))
         grades = (root / "out1" / "grades.csv").read_text()
         assert grades == (root / "out2" / "grades.csv").read_text()
+        if args.cluster:
+            assert grades == (root / "out3" / "grades.csv").read_text()
 
     n = args.copies
     full = grades.count(f",{session.max_points:g},{session.max_points:g},ok,")
@@ -131,7 +146,20 @@ def main() -> None:
           "   (target <= 1.25 x bare)")
     print(f"{'grade --jobs 2':28}{t_two:9.2f}{t_two / n:16.3f}{t_two / t_bare:8.2f}")
     print(f"throughput of --jobs 2 over --jobs 1: {t_one / t_two:.2f} x   (target >= 1.7 x)")
+    if args.cluster:
+        print(f"{'grade --scheduler (2 x 1)':28}{t_dask:9.2f}{t_dask / n:16.3f}{t_dask / t_bare:8.2f}"
+              f"   ({t_dask / t_two:.2f} x --jobs 2; same grades.csv)")
     print(f"(two CPU-bound processes on this machine right now: {spare:.2f} x the throughput of one)")
+
+
+@contextlib.contextmanager
+def local_cluster():
+    """The address of a Dask cluster of two one-thread worker processes on 127.0.0.1."""
+    import distributed
+
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  host="127.0.0.1", dashboard_address=None) as cluster:
+        yield cluster.scheduler_address
 
 
 if __name__ == "__main__":

@@ -174,6 +174,61 @@ class FiniteMDP:
         args.update(changes)
         return FiniteMDP(**args)
 
+    @classmethod
+    def from_gymnasium(cls, env, horizon: int) -> "FiniteMDP":
+        """The finite-horizon MDP of a Gymnasium toy-text environment (Definition 1.10).
+
+        FrozenLake (slippery or not, any map), CliffWalking and Taxi expose their dynamics as a
+        table ``P[s][a] = [(prob, next_state, reward, terminated), ...]``; this reads it.
+        Repeated next states of one (s, a) are merged (their probabilities added), and their
+        rewards must agree, since the reward of a FiniteMDP is a function of (s, a, s').
+
+        Gymnasium's episode ends at the first transition flagged ``terminated``, and no reward
+        follows.  Here every next state entered with that flag becomes absorbing with zero
+        reward (a self-loop with r = 0 for every action).  Then, under any policy, the
+        return of the MDP over H steps has exactly the law of the reward collected by a
+        Gymnasium episode stopped after at most H steps, started from the initial law or from
+        any state such an episode can visit; the cut at H steps is the horizon of Definition
+        1.10 (it plays the role of Gymnasium's truncation).  This needs termination to be a
+        property of the next state, which is checked on every transition that such an episode
+        can use (Taxi's table also lists moves out of "passenger delivered" states that no
+        episode reaches; they are kept as they are).
+
+        Parameters
+        ----------
+        env : gymnasium.Env or object
+            Wrapped or not (``env.unwrapped`` is read).  Only its attributes ``P``,
+            ``observation_space.n``, ``action_space.n`` and ``initial_state_distrib`` are
+            used; no Gymnasium class is needed to read them.
+        horizon : int
+            H >= 1, the number of decisions.
+
+        Returns
+        -------
+        FiniteMDP
+            Stationary: ``P`` (H, S, A, S), ``r`` (H, S, A, S), ``mu`` (S,) from
+            ``initial_state_distrib``; state indices are Gymnasium's observations.  Known
+            environments get readable names (FrozenLake tiles such as ``"S(0,0)"``, actions
+            ``left/down/right/up``; CliffWalking ``up/right/down/left``; Taxi's six actions).
+
+        Raises
+        ------
+        ValueError
+            Naming the problem: no table, non-Discrete spaces, horizon < 1, an empty or
+            malformed row, probabilities not summing to 1, two rewards for one transition
+            (as in the slippery CliffWalking, where a slip into the cliff and a bump into the
+            wall both lead back to the start; see Remark 1.11 (ii)), termination that depends
+            on more than the next state, a missing or invalid initial law.
+
+        Notes
+        -----
+        The implementation lives in :mod:`course.gym`, which needs the ``gym`` extra
+        (``pip install 'cr15-course-kit[gym]'``).
+        """
+        from .gym import mdp_from_table
+
+        return mdp_from_table(env, horizon)
+
     def state_index(self, name: str) -> int:
         """Index of the state called ``name``."""
         try:

@@ -16,6 +16,16 @@ Resuming: ``OUT/results/<student>.json`` is written atomically (temporary file, 
 submission's bytes, of the reference key and of the settings. A rerun skips every submission
 whose result has the current key (unless ``force``), so a batch killed at any moment and
 rerun ends with the same results, hence the same ``grades.csv``.
+
+Where the submissions run: in a pool of local processes (``jobs``), or on the workers of an
+existing Dask cluster (``scheduler``, see :mod:`grader.cluster`). Both paths compute each row
+with :func:`compute_row` and write it with :func:`write_row` in the grading process, so the
+job keys, result files and reports do not depend on where a submission ran: a batch started
+on a cluster can be resumed locally, and the other way round.
+
+A row marked ``"transient": true`` records a failure of the grading machinery rather than
+of the submission (a worker without a working sandbox, a worker running another version of
+the kit): a rerun grades that submission again.
 """
 
 from __future__ import annotations
@@ -74,6 +84,22 @@ class Settings:
                            self.isolation, self.max_bytes], sort_keys=True)
         return hashlib.sha256(data.encode()).hexdigest()
 
+    def to_dict(self) -> dict:
+        """The settings as plain JSON data (the inverse of :meth:`from_dict`)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Settings":
+        """Rebuild settings from :meth:`to_dict`'s output (``ValueError`` if malformed)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        if not isinstance(data, dict) or set(data) != names or not isinstance(data["limits"], dict):
+            raise ValueError(f"settings must be a dict with the keys {sorted(names)}")
+        try:
+            limits = jail_module.Limits(**data["limits"])
+        except TypeError as exc:
+            raise ValueError(f"malformed limits in the settings ({exc})") from None
+        return cls(**{**data, "limits": limits})
+
 
 def _digest(*parts) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
@@ -125,8 +151,13 @@ def library_fingerprint() -> str:
     """
     import course
 
+    return sources_fingerprint(course)
+
+
+def sources_fingerprint(package) -> str:
+    """SHA-256 (hex) of the names and bytes of every ``.py`` file of an imported package."""
     digest = hashlib.sha256()
-    root = Path(course.__file__).resolve().parent
+    root = Path(package.__file__).resolve().parent
     for path in sorted(root.rglob("*.py")):
         digest.update(str(path.relative_to(root)).encode())
         digest.update(path.read_bytes())
@@ -174,6 +205,11 @@ def _blank_questions(session, message: str) -> dict:
     return {q.id: {"points": 0.0, "max": q.points, "message": message} for q in session.questions}
 
 
+#: Keys of every result row (a row may also hold ``"transient": true``).
+ROW_KEYS = frozenset({"schema", "student", "session", "job_key", "status", "message",
+                      "isolation", "questions", "total", "max", "seconds"})
+
+
 def _result(session, student, job_key, status, message, isolation, questions, seconds=0.0):
     return {"schema": RESULT_SCHEMA, "student": student, "session": session.session_id,
             "job_key": job_key, "status": status, "message": message, "isolation": isolation,
@@ -182,17 +218,50 @@ def _result(session, student, job_key, status, message, isolation, questions, se
             "max": session.max_points, "seconds": round(seconds, 3)}
 
 
-def grade_one(task) -> dict:
-    """Grade one readable submission and write its result file (runs in a worker).
+def ungraded_row(session, student: str, job_key: str, status: str, message: str,
+                 isolation: str, *, transient: bool = False) -> dict:
+    """The result row of a submission that could not be graded (every question at 0).
 
-    ``task`` is ``(student, key, nb, note, job_key, session, reference, settings, results_dir)``;
-    the work folder is made in ``results_dir/../.work``.
+    ``transient`` marks a failure of the grading machinery, not of the submission: a rerun
+    grades such a submission again instead of keeping the row.
+    """
+    row = _result(session, student, job_key, status, message, isolation,
+                  _blank_questions(session, "not graded"))
+    if transient:
+        row["transient"] = True
+    return row
+
+
+def compute_row(student: str, nb, note: str, job_key: str, session, reference: dict,
+                settings: Settings, workroot=None) -> dict:
+    """Run one readable submission and score it: its result row (nothing is written).
+
+    Parameters
+    ----------
+    student : str
+        The student id recorded in the row.
+    nb : nbformat.NotebookNode
+        The submission, as read by :func:`grader.intake.read_submission`.
+    note : str
+        The intake's note, put first in the row's message.
+    job_key : str
+        The submission's job key (see the module docstring).
+    session : grader.authoring.Session
+    reference : dict
+        The reference answers, by question id (:func:`reference_answers`).
+    settings : Settings
+    workroot : path-like, optional
+        Where the kernel's temporary work folder is made (default the temporary folder).
+
+    Returns
+    -------
+    dict
+        The result row. A failure of the grader on this submission gives an ``"error"`` row
+        rather than an exception: one submission must never stop the batch.
     """
     from grader import compare
 
-    student, key, nb, note, job_key, session, reference, settings, results_dir = task
     try:
-        workroot = Path(results_dir).parent / WORK_FOLDER
         result, answers = _run_and_parse(nb, session, settings, workroot)
         questions = {}
         for question in session.questions:
@@ -200,13 +269,29 @@ def grade_one(task) -> dict:
             questions[question.id] = {"points": float(points), "max": question.points,
                                       "message": message}
         message = "; ".join(filter(None, [note, result.message]))
-        row = _result(session, student, job_key, result.status, message, result.isolation,
-                      questions, result.seconds)
+        return _result(session, student, job_key, result.status, message, result.isolation,
+                       questions, result.seconds)
     except Exception as exc:  # one submission must never stop the batch
-        row = _result(session, student, job_key, "error",
-                      f"the grader failed on this submission ({type(exc).__name__})",
-                      settings.isolation, _blank_questions(session, "not graded"))
+        return ungraded_row(session, student, job_key, "error",
+                            f"the grader failed on this submission ({type(exc).__name__})",
+                            settings.isolation)
+
+
+def write_row(results_dir, key: str, row: dict) -> None:
+    """Write ``row`` atomically as ``results_dir/<key>.json``."""
     write_json_atomically(Path(results_dir) / f"{key}.json", row)
+
+
+def grade_one(task) -> dict:
+    """Grade one readable submission and write its result file (runs in a local worker).
+
+    ``task`` is ``(student, key, nb, note, job_key, session, reference, settings, results_dir)``;
+    the work folder is made in ``results_dir/../.work``.
+    """
+    student, key, nb, note, job_key, session, reference, settings, results_dir = task
+    workroot = Path(results_dir).parent / WORK_FOLDER
+    row = compute_row(student, nb, note, job_key, session, reference, settings, workroot)
+    write_row(results_dir, key, row)
     return row
 
 
@@ -282,10 +367,10 @@ def _graded(tasks: list, jobs: int, make_bar):
 
 def _worker_died(task) -> dict:
     student, key, _, _, job_key, session, _, settings, results_dir = task
-    row = _result(session, student, job_key, "killed",
-                  "the grader's worker process died while grading this submission",
-                  settings.isolation, _blank_questions(session, "not graded"))
-    write_json_atomically(Path(results_dir) / f"{key}.json", row)
+    row = ungraded_row(session, student, job_key, "killed",
+                       "the grader's worker process died while grading this submission",
+                       settings.isolation)
+    write_row(results_dir, key, row)
     return row
 
 
@@ -295,7 +380,7 @@ def grade_folder(session, submissions, out, *, jobs: int | None = None,
                  cell_timeout: float = 60, wall_timeout: float | None = None,
                  limits: jail_module.Limits | None = None, sandbox: str = "auto",
                  force: bool = False, cache_dir=None, progress: bool = True,
-                 max_bytes: int = intake.MAX_BYTES) -> list[dict]:
+                 max_bytes: int = intake.MAX_BYTES, scheduler: str | None = None) -> list[dict]:
     """Grade every submission of ``submissions`` for ``session`` into ``out``.
 
     Parameters
@@ -307,7 +392,8 @@ def grade_folder(session, submissions, out, *, jobs: int | None = None,
     out : path-like
         Output folder: ``results/``, ``grades.csv``, ``feedback/``, ``summary.html``.
     jobs : int, optional
-        Submissions graded at once (default: the number of cores).
+        Submissions graded at once by local processes (default: the number of cores). Not
+        allowed with ``scheduler``, where the workers' threads decide.
     cell_timeout, wall_timeout : float
         Seconds per cell and per notebook (see :func:`grader.run.execute`).
     limits : grader.sandbox.Limits, optional
@@ -322,6 +408,10 @@ def grade_folder(session, submissions, out, *, jobs: int | None = None,
         Show a tqdm progress bar.
     max_bytes : int
         Size cap of a submission file.
+    scheduler : str, optional
+        Address of a Dask scheduler (``tcp://host:8786``): run the submissions on its
+        workers (:mod:`grader.cluster`) instead of local processes. The reference answers
+        are still computed here, and every result file is written here.
 
     Returns
     -------
@@ -331,10 +421,14 @@ def grade_folder(session, submissions, out, *, jobs: int | None = None,
     Raises
     ------
     GradingError
-        When the reference answers cannot be computed.
+        When the reference answers cannot be computed, or the Dask scheduler cannot be
+        reached (or ``distributed`` is not installed).
     ValueError
         For a missing submissions folder or bad settings.
     """
+    if scheduler is not None and jobs is not None:
+        raise ValueError("jobs does not apply with a scheduler: the cluster's worker threads "
+                         "decide how many submissions run at once")
     if jobs is None:
         jobs = os.cpu_count() or 1
     if jobs < 1:
@@ -345,9 +439,24 @@ def grade_folder(session, submissions, out, *, jobs: int | None = None,
     out = Path(out)
     results_dir = out / "results"
     results_dir.mkdir(parents=True, exist_ok=True)
-    with _exclusive(out / ".batch.lock"):
-        return _grade_locked(session, found, out, results_dir, settings, jobs, force,
+    with _exclusive(out / ".batch.lock"), _runner(scheduler, jobs) as graded:
+        return _grade_locked(session, found, out, results_dir, settings, graded, force,
                              cache_dir, progress)
+
+
+@contextlib.contextmanager
+def _runner(scheduler: str | None, jobs: int):
+    """The function ``graded(tasks, make_bar)`` yielding each task's written row as it ends.
+
+    With a scheduler, the connection is made (or fails) here, before any work is done.
+    """
+    if scheduler is None:
+        yield lambda tasks, make_bar: _graded(tasks, jobs, make_bar)
+        return
+    from grader import cluster
+
+    with cluster.connect(scheduler) as client:
+        yield lambda tasks, make_bar: cluster.graded_on_cluster(client, tasks, make_bar)
 
 
 @contextlib.contextmanager
@@ -376,7 +485,7 @@ def _exclusive(path: Path, wait: float = 10.0):
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
-def _grade_locked(session, found, out, results_dir, settings, jobs, force, cache_dir, progress):
+def _grade_locked(session, found, out, results_dir, settings, graded, force, cache_dir, progress):
     """The body of :func:`grade_folder`, run while holding the output folder's lock."""
     from tqdm import tqdm
 
@@ -395,12 +504,12 @@ def _grade_locked(session, found, out, results_dir, settings, jobs, force, cache
             read = intake.read_submission(entry.path, session, max_bytes=max_bytes)
         job_key = _digest(RESULT_SCHEMA, read.digest, read.error, reference_key, settings.fingerprint())
         previous = _read_json(path)
-        if not force and isinstance(previous, dict) and previous.get("job_key") == job_key:
+        if (not force and isinstance(previous, dict) and previous.get("job_key") == job_key
+                and not previous.get("transient")):
             rows[entry.student] = previous
         elif read.error:
-            row = _result(session, entry.student, job_key, "invalid", read.error, level,
-                          _blank_questions(session, "not graded"))
-            write_json_atomically(path, row)
+            row = ungraded_row(session, entry.student, job_key, "invalid", read.error, level)
+            write_row(results_dir, entry.key, row)
             rows[entry.student] = row
         else:
             tasks.append((entry.student, entry.key, read.nb, read.note, job_key, session,
@@ -410,7 +519,7 @@ def _grade_locked(session, found, out, results_dir, settings, jobs, force, cache
         return tqdm(total=len(found), initial=len(found) - len(tasks), unit="notebook",
                     desc=f"grading {session.session_id}", disable=not progress)
 
-    for row in _graded(tasks, jobs, make_bar):
+    for row in graded(tasks, make_bar):
         rows[row["student"]] = row
     shutil.rmtree(out / WORK_FOLDER, ignore_errors=True)
     ordered = [rows[s.student] for s in found]

@@ -12,7 +12,8 @@ Three figures for the same ``--copies`` notebooks (copies of a session's solutio
 3. the same with ``--jobs 2``;
 4. with ``--cluster``: the same on a Dask ``LocalCluster`` of two worker processes of one
    thread each (``--scheduler ADDRESS``), the cost of sending the work as JSON to workers
-   instead of a local pool (same machine, same parallelism).
+   instead of a local pool (same machine, same parallelism; the cluster's start-up is not
+   timed, its workers' first imports are).
 
 Printed: total and per-notebook seconds, grading per notebook relative to bare execution
 (target at most 1.25 with one job) and the throughput of two jobs relative to one (target at
@@ -122,13 +123,12 @@ def main() -> None:
 
         t_bare = t_one = t_two = t_dask = float("inf")
         spare = parallelism()
-        with contextlib.ExitStack() as stack:
-            address = stack.enter_context(local_cluster()) if args.cluster else None
-            for _ in range(max(1, args.repeat)):
-                t_bare = min(t_bare, bare(paths))
-                t_one = min(t_one, grade(solutions, session.session_id, submissions, root / "out1", 1))
-                t_two = min(t_two, grade(solutions, session.session_id, submissions, root / "out2", 2))
-                if address:
+        for _ in range(max(1, args.repeat)):
+            t_bare = min(t_bare, bare(paths))
+            t_one = min(t_one, grade(solutions, session.session_id, submissions, root / "out1", 1))
+            t_two = min(t_two, grade(solutions, session.session_id, submissions, root / "out2", 2))
+            if args.cluster:  # started for its run only: idle, it would still slow the others
+                with local_cluster() as address:
                     t_dask = min(t_dask, grade(solutions, session.session_id, submissions,
                                                root / "out3", 2, address))
         grades = (root / "out1" / "grades.csv").read_text()

@@ -22,6 +22,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from grader import skip_unused_import_cost
+
 
 def _default_solutions() -> Path:
     """``./solutions`` if it exists, else the ``solutions/`` of the checkout holding ``course``."""
@@ -108,22 +110,10 @@ def main_grade(argv: list[str]) -> int:
     return 0
 
 
-def _skip_unused_import_cost() -> None:
-    """Keep jsonschema from loading its optional ``rfc3987_syntax`` format plugin.
-
-    nbformat imports jsonschema, which imports that plugin when installed; the plugin
-    compiles dozens of grammars at import (about a second, paid by the batch and by every
-    worker), for IRI format checks that nbformat never asks for. Marking the module as absent
-    in this command's own process makes jsonschema skip it. Nothing else changes.
-    """
-    if "jsonschema" not in sys.modules:
-        sys.modules.setdefault("rfc3987_syntax", None)
-
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point: dispatch to ``assign`` or ``grade``; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    _skip_unused_import_cost()
+    skip_unused_import_cost()
     commands = {"assign": None, "grade": main_grade}
     if not argv or argv[0] not in commands:
         print("usage: python -m grader {assign,grade} ...\n"

@@ -66,7 +66,12 @@ import secrets
 import socket
 import warnings
 
-from grader import batch
+from grader import skip_unused_import_cost
+
+# A Dask worker imports this module to run grade_json: spare it a second of unused imports.
+skip_unused_import_cost()
+
+from grader import batch  # noqa: E402  (after the line above, which must precede nbformat)
 
 #: Version of the task and answer layout exchanged with the workers.
 PROTOCOL = 1

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .checks import as_generator, positive_int
 from .dp import bellman_backup
 from .mdp import FiniteMDP
 from .policies import as_randomized
@@ -290,12 +291,10 @@ def fitted_backward_induction(mdp: FiniteMDP, features, ridge: float = 0.0, stat
     phi = _check_features(features, S)
     projector = _projector(phi, _check_weights(state_weights, S), _check_ridge(ridge))
     if n_samples is not None:
-        if isinstance(n_samples, bool) or not isinstance(n_samples, (numbers.Integral, np.integer)) \
-                or n_samples < 1:
-            raise ValueError(f"n_samples must be a positive integer, got {n_samples!r}")
+        positive_int(n_samples, "n_samples")
         if rng is None:
             raise ValueError("sampled targets (n_samples) need an rng (a numpy.random.Generator or a seed)")
-        rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        rng = as_generator(rng)
     pi = None if policy is None else as_randomized(mdp, policy)
     d = phi.shape[1]
     V = np.zeros((H + 1, S))

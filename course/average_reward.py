@@ -34,8 +34,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .dp import TIE_RTOL
-from .discounted import induced_chain, stationary_model
+from .discounted import (_check_epsilon, _check_max_iter, _greedy, _lookahead, _tie_tolerance, induced_chain,
+                         stationary_model)
 from .mdp import FiniteMDP
 
 __all__ = ["recurrent_classes", "is_unichain", "limit_matrix", "stationary_distribution", "gain_vector",
@@ -87,8 +87,8 @@ def _irreducible_stationary(P_C: np.ndarray) -> np.ndarray:
     system[-1] = 1.0                 # one balance equation is redundant: replace it by the normalization
     rhs = np.zeros(n)
     rhs[-1] = 1.0
-    law = np.linalg.solve(system, rhs)
-    return np.clip(law, 0.0, None) / np.clip(law, 0.0, None).sum()
+    law = np.clip(np.linalg.solve(system, rhs), 0.0, None)
+    return law / law.sum()
 
 
 def _stationary_laws(P_pi: np.ndarray, classes: list[np.ndarray]) -> np.ndarray:
@@ -352,31 +352,24 @@ def relative_value_iteration(mdp: FiniteMDP, epsilon: float = 1e-8, reference_st
     RelativeValueIterationResult
     """
     model = stationary_model(mdp)
-    S, A = model.r.shape
+    S = model.r.shape[0]
     s0 = _check_state(reference_state, S, "reference_state")
     tau = float(aperiodicity)
     if not 0.0 <= tau < 1.0:
         raise ValueError(f"aperiodicity (the self-loop weight tau) must be in [0, 1), got {aperiodicity!r}")
-    epsilon = float(epsilon)
-    if not epsilon > 0 or not math.isfinite(epsilon):
-        raise ValueError(f"epsilon must be a positive number, got {epsilon}")
-    if int(max_iter) != max_iter or max_iter < 1:
-        raise ValueError(f"max_iter must be a positive integer, got {max_iter}")
-    P2 = model.P.reshape(S * A, S)
-    r_masked = np.where(model.allowed, model.r, -np.inf)
+    epsilon = _check_epsilon(epsilon)
+    max_iter = _check_max_iter(max_iter)
     h = np.zeros(S)
-    for k in range(1, int(max_iter) + 1):
+    for k in range(1, max_iter + 1):
         # transformed backup: r + (1 - tau) P h + tau h(s); the last term does not depend on a
-        Th = (r_masked + (1.0 - tau) * (P2 @ h).reshape(S, A)).max(axis=1) + tau * h
+        Th = _lookahead(model, h, 1.0 - tau).max(axis=1) + tau * h
         diff = Th - h
         lower, upper = float(diff.min()), float(diff.max())
         if upper - lower < epsilon:
             break
         h = Th - Th[s0]
-    Q = r_masked + (P2 @ h).reshape(S, A) * (1.0 - tau)
-    best = Q.max(axis=1)
-    tol = TIE_RTOL * (float(np.abs(model.r).max()) + (1.0 - tau) * float(np.abs(h).max()))
-    policy = np.argmax(Q >= (best - tol)[:, None], axis=1).astype(np.int64)
+    # greedy for the transformed model, whose Q differs from r + (1 - tau) P h by tau h(s) only
+    _, policy = _greedy(_lookahead(model, h, 1.0 - tau), _tie_tolerance(model, h, 1.0 - tau))
     bias = (1.0 - tau) * h
     for arr in (bias, policy):
         arr.flags.writeable = False

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .checks import positive_int
 from .examples.treatments import BanditEnvironment, posterior_predictive
 
 __all__ = ["bernoulli_kl", "kl_upper_confidence", "kl_ucb_index", "ucb1_index",
@@ -163,7 +164,7 @@ def kl_ucb_index(means, counts, t, c: float = 0.0) -> np.ndarray:
     counts = np.asarray(counts, dtype=np.float64)
     if np.any(np.isnan(counts)) or np.any(counts < 0):
         raise ValueError("counts must be nonnegative")
-    if not np.isscalar(t) and np.ndim(t) != 0:
+    if np.ndim(t) != 0:
         raise ValueError("t must be a single number of pulls")
     means, counts = np.broadcast_arrays(means, counts)
     return _kl_ucb(means, counts, float(t), float(c))
@@ -294,9 +295,7 @@ class EpsilonGreedy(BanditAlgorithm):
 
     def select(self, t, counts, sums, rng):
         R, K = counts.shape
-        with np.errstate(divide="ignore", invalid="ignore"):
-            empirical = np.where(counts > 0, sums / counts, np.inf)
-        arms = argmax_random_ties(empirical, rng)
+        arms = argmax_random_ties(_empirical_means(counts, sums, unseen=np.inf), rng)
         explore = rng.random(R) < self.rate(t, K)
         arms[explore] = rng.integers(0, K, size=int(explore.sum()))
         return arms
@@ -335,8 +334,7 @@ class UCB1(BanditAlgorithm):
         self.exploration = exploration
 
     def select(self, t, counts, sums, rng):
-        with np.errstate(divide="ignore", invalid="ignore"):
-            means = np.where(counts > 0, sums / counts, 0.0)
+        means = _empirical_means(counts, sums, unseen=0.0)
         return argmax_random_ties(ucb1_index(means, counts, t, self.exploration), rng)
 
 
@@ -356,8 +354,7 @@ class KLUCB(BanditAlgorithm):
         self.c = c
 
     def select(self, t, counts, sums, rng):
-        with np.errstate(divide="ignore", invalid="ignore"):
-            means = np.clip(np.where(counts > 0, sums / counts, 0.0), 0.0, 1.0)
+        means = np.clip(_empirical_means(counts, sums, unseen=0.0), 0.0, 1.0)
         return argmax_random_ties(_kl_ucb(means, counts.astype(np.float64), float(t), self.c), rng)
 
 
@@ -494,8 +491,8 @@ def run_bandit(algorithm: BanditAlgorithm, means, horizon: int, runs: int, rng, 
     """
     if not isinstance(algorithm, BanditAlgorithm):
         raise ValueError(f"algorithm must be a BanditAlgorithm, got {type(algorithm).__name__}")
-    horizon = _positive_int(horizon, "horizon")
-    runs = _positive_int(runs, "runs")
+    horizon = positive_int(horizon, "horizon")
+    runs = positive_int(runs, "runs")
     rng = np.random.default_rng(rng)
     outcome_rng, choice_rng = rng.spawn(2)
     env = means if isinstance(means, BanditEnvironment) else BanditEnvironment(means, outcome_rng, kind=kind)
@@ -521,6 +518,12 @@ def run_bandit(algorithm: BanditAlgorithm, means, horizon: int, runs: int, rng, 
 
 # --------------------------------------------------------------------------- validation helpers
 
+def _empirical_means(counts: np.ndarray, sums: np.ndarray, unseen: float) -> np.ndarray:
+    """``sums / counts`` of shape (R, K), with ``unseen`` for the arms never pulled."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(counts > 0, sums / counts, unseen)
+
+
 def _probabilities(x, what: str) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
     if np.any(np.isnan(x)) or np.any((x < 0) | (x > 1)):
@@ -533,9 +536,3 @@ def _means(means) -> np.ndarray:
     if means.ndim != 1 or means.size < 1:
         raise ValueError(f"means must be a nonempty 1-d array, got shape {means.shape}")
     return _probabilities(means, "means")
-
-
-def _positive_int(value, what: str) -> int:
-    if isinstance(value, bool) or int(value) != value or value < 1:
-        raise ValueError(f"{what} must be a positive integer, got {value!r}")
-    return int(value)

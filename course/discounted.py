@@ -29,7 +29,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .dp import TIE_RTOL
+from .checks import constant_in_time
+from .dp import TIE_RTOL, _greedy as _greedy_into
 from .mdp import FiniteMDP
 from .policies import as_randomized
 
@@ -57,13 +58,6 @@ class StationaryModel(NamedTuple):
     r: np.ndarray
     allowed: np.ndarray
 
-
-def _constant_in_time(arr: np.ndarray) -> bool:
-    if arr.shape[0] == 1 or arr.strides[0] == 0:  # a broadcast view is constant by construction
-        return True
-    return bool(np.array_equal(arr, np.broadcast_to(arr[0], arr.shape)))
-
-
 def stationary_model(mdp: FiniteMDP) -> StationaryModel:
     """Kernel, expected reward and admissible actions of a stationary MDP, without the horizon.
 
@@ -89,7 +83,7 @@ def stationary_model(mdp: FiniteMDP) -> StationaryModel:
         raise ValueError(f"expected a FiniteMDP, got {type(mdp).__name__}")
     for name, arr in [("kernel P", mdp.P), ("expected reward", mdp.expected_reward),
                       ("admissible-action mask", mdp.allowed)]:
-        if not _constant_in_time(arr):
+        if not constant_in_time(arr):
             t = int(np.argmax([not np.array_equal(arr[t], arr[0]) for t in range(arr.shape[0])]))
             raise ValueError(f"the discounted and average-reward criteria need a stationary MDP, but its "
                              f"{name} is time-dependent (time {t} differs from time 0)")
@@ -156,6 +150,19 @@ def _check_gamma(gamma) -> float:
     return g
 
 
+def _check_epsilon(epsilon) -> float:
+    epsilon = float(epsilon)
+    if not epsilon > 0 or not math.isfinite(epsilon):
+        raise ValueError(f"epsilon must be a positive number, got {epsilon}")
+    return epsilon
+
+
+def _check_max_iter(max_iter, minimum: int = 1) -> int:
+    if int(max_iter) != max_iter or max_iter < minimum:
+        raise ValueError(f"max_iter must be an integer >= {minimum}, got {max_iter}")
+    return int(max_iter)
+
+
 def _check_vector(V, S: int, what: str) -> np.ndarray:
     V = np.asarray(V, dtype=np.float64)
     if V.shape != (S,):
@@ -220,10 +227,18 @@ def _masked_rewards(model: StationaryModel) -> np.ndarray:
     return np.where(model.allowed, model.r, -np.inf)
 
 
+def _lookahead(model: StationaryModel, V: np.ndarray, gamma: float) -> np.ndarray:
+    """``Q = r + gamma P V``, shape (S, A), ``-inf`` on forbidden actions."""
+    S, A = model.r.shape
+    return _masked_rewards(model) + gamma * (model.P.reshape(S * A, S) @ V).reshape(S, A)
+
+
 def _greedy(Q: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
-    """Row maxima of Q (S, A) and the lowest action within ``tol`` of them."""
-    best = Q.max(axis=1)
-    return best, np.argmax(Q >= (best - tol)[:, None], axis=1).astype(np.int64)
+    """Row maxima of Q (S, A) and the lowest action within ``tol`` of them (as in course.dp)."""
+    best = np.empty(Q.shape[0])
+    choice = np.empty(Q.shape[0], dtype=np.int64)
+    _greedy_into(Q, tol, best, choice)
+    return best, choice
 
 
 def _tie_tolerance(model: StationaryModel, V: np.ndarray, gamma: float) -> float:
@@ -251,9 +266,8 @@ def bellman_optimality(mdp: FiniteMDP, V, gamma: float) -> Backup:
     """
     gamma = _check_gamma(gamma)
     model = stationary_model(mdp)
-    S, A = model.r.shape
-    V = _check_vector(V, S, "V")
-    Q = _masked_rewards(model) + gamma * (model.P.reshape(S * A, S) @ V).reshape(S, A)
+    V = _check_vector(V, model.r.shape[0], "V")
+    Q = _lookahead(model, V, gamma)
     best, choice = _greedy(Q, _tie_tolerance(model, V, gamma))
     return Backup(Q, best, choice)
 
@@ -326,21 +340,15 @@ def value_iteration(mdp: FiniteMDP, gamma: float, epsilon: float = 1e-8, max_ite
     ValueIterationResult
     """
     gamma = _check_gamma(gamma)
-    epsilon = float(epsilon)
-    if not epsilon > 0 or not math.isfinite(epsilon):
-        raise ValueError(f"epsilon must be a positive number, got {epsilon}")
-    if max_iter is not None and (int(max_iter) != max_iter or max_iter < 1):
-        raise ValueError(f"max_iter must be a positive integer, got {max_iter}")
+    epsilon = _check_epsilon(epsilon)
+    limit = None if max_iter is None else _check_max_iter(max_iter)
     model = stationary_model(mdp)
-    S, A = model.r.shape
+    S = model.r.shape[0]
     V = np.zeros(S) if V0 is None else _check_vector(V0, S, "V0").copy()
-    P2 = model.P.reshape(S * A, S)
-    r_masked = _masked_rewards(model).reshape(S * A)
     threshold = math.inf if gamma == 0 else epsilon * (1 - gamma) / (2 * gamma)
-    limit = max_iter
-    k, delta = 0, math.inf
+    k = 0
     while True:
-        V_new = (r_masked + gamma * (P2 @ V)).reshape(S, A).max(axis=1)
+        V_new = _lookahead(model, V, gamma).max(axis=1)
         delta = float(np.abs(V_new - V).max())
         V, k = V_new, k + 1
         if delta < threshold:
@@ -349,9 +357,8 @@ def value_iteration(mdp: FiniteMDP, gamma: float, epsilon: float = 1e-8, max_ite
             limit = 1 + int(math.ceil(math.log(threshold / delta) / math.log(gamma))) + 10
         if k >= limit:
             break
-    _, policy = _greedy(_masked_rewards(model) + gamma * (P2 @ V).reshape(S, A),
-                        _tie_tolerance(model, V, gamma))
-    bound = 0.0 if gamma == 0 else gamma * delta / (1 - gamma)
+    _, policy = _greedy(_lookahead(model, V, gamma), _tie_tolerance(model, V, gamma))
+    bound = gamma * delta / (1 - gamma)
     for arr in (V, policy):
         arr.flags.writeable = False
     return ValueIterationResult(V=V, policy=policy, iterations=k, error_bound=2 * bound,
@@ -420,8 +427,9 @@ def policy_iteration(mdp: FiniteMDP, gamma: float, policy0=None,
         If the policy still changes after ``max_iter`` improvements (not expected to happen).
     """
     gamma = _check_gamma(gamma)
+    max_iter = _check_max_iter(max_iter, minimum=0)
     model = stationary_model(mdp)
-    S, A = model.r.shape
+    S = model.r.shape[0]
     if policy0 is None:
         _, policy = _greedy(_masked_rewards(model), _tie_tolerance(model, np.zeros(S), gamma))
     else:
@@ -431,12 +439,10 @@ def policy_iteration(mdp: FiniteMDP, gamma: float, policy0=None,
                              f"got {policy.dtype} {policy.shape}")
         stationary_policy(mdp, policy)  # validates range and admissibility
         policy = policy.astype(np.int64)
-    P2 = model.P.reshape(S * A, S)
-    r_masked = _masked_rewards(model)
     states = np.arange(S)
     for improvements in range(max_iter + 1):
         V = policy_evaluation(mdp, policy, gamma)
-        Q = r_masked + gamma * (P2 @ V).reshape(S, A)
+        Q = _lookahead(model, V, gamma)
         tol = _tie_tolerance(model, V, gamma)
         best, greedy = _greedy(Q, tol)
         better = best > Q[states, policy] + tol
@@ -449,7 +455,7 @@ def policy_iteration(mdp: FiniteMDP, gamma: float, policy0=None,
     if not np.array_equal(greedy, policy):   # the same value, with the lowest-index actions
         policy = greedy
         V = policy_evaluation(mdp, policy, gamma)
-        Q = r_masked + gamma * (P2 @ V).reshape(S, A)
+        Q = _lookahead(model, V, gamma)
     for arr in (policy, V, Q):
         arr.flags.writeable = False
     return PolicyIterationResult(policy=policy, V=V, Q=Q, improvements=improvements, value=float(mdp.mu @ V))

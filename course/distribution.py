@@ -22,6 +22,8 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from .checks import as_generator
+
 __all__ = ["Distribution", "MERGE_RTOL", "PROB_SUM_TOL", "QUANTILE_TOL", "merge_close_values"]
 
 #: Relative merge tolerance: atoms closer than ``MERGE_RTOL * max(1, max |atom|)`` are merged.
@@ -145,15 +147,6 @@ def _points(x, what: str) -> np.ndarray:
     if np.isnan(arr).any():
         raise ValueError(f"{what} contains NaN")
     return arr
-
-
-def _as_generator(rng) -> np.random.Generator:
-    if isinstance(rng, np.random.Generator):
-        return rng
-    if isinstance(rng, (numbers.Integral, np.random.SeedSequence)) and not isinstance(rng, bool):
-        return np.random.default_rng(rng)
-    raise ValueError(f"rng must be a numpy.random.Generator or an integer seed, got {rng!r}")
-
 
 def _dot(a: np.ndarray, b: np.ndarray) -> float:
     """Inner product of two vectors of shape (n,).
@@ -650,7 +643,7 @@ class Distribution:
         is mapped to the first atom whose cumulative probability exceeds U.
         """
         n = _nonneg_int(n, "n")
-        gen = _as_generator(rng)
+        gen = as_generator(rng)
         u = gen.random(n)
         idx = np.searchsorted(self._cumulative()[0][1:], u, side="right")
         return self._atoms[np.minimum(idx, len(self) - 1)]

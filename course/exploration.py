@@ -27,9 +27,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .checks import positive_int
 from .dp import backward_induction
-from .mdp import FiniteMDP
-from .policies import HistoryPolicy
+from .mdp import ROW_SUM_TOL, FiniteMDP
+from .policies import HistoryPolicy, uniform_policy
 from .simulate import inverse_cdf_table, simulate
 
 __all__ = ["EpisodicRun", "psrl", "optimistic_exploration", "epsilon_greedy_q_learning",
@@ -261,8 +262,7 @@ def psrl(mdp: FiniteMDP, episodes: int, runs: int, rng, *, prior: float = 1.0,
         gamma = rng.standard_gamma(prior + counts)
         total = gamma.sum(axis=-1, keepdims=True)
         kernels = np.where(total > 0, gamma / np.where(total > 0, total, 1.0), 1.0 / mdp.n_states)
-        return _onehot(_plan(mdp, lambda t, W: np.einsum("rsak,rsak->rsa", kernels, W), runs)[1],
-                       mdp.n_actions)
+        return _onehot(backward_induction_batch(kernels, mdp)[1], mdp.n_actions)
 
     return _episodes(mdp, episodes, runs, rng, choose, target_state, f"PSRL(prior={prior})")
 
@@ -353,12 +353,11 @@ def epsilon_greedy_q_learning(mdp: FiniteMDP, episodes: int, runs: int, rng, *, 
     Q = np.full((runs, H + 1, S, A), initial_value)
     Q[:, H] = 0.0
     visits = np.zeros((runs, H, S, A), dtype=np.int64)
-    allowed = np.broadcast_to(mdp.allowed, (runs, H, S, A))
-    uniform = allowed / allowed.sum(axis=-1, keepdims=True)
+    uniform = uniform_policy(mdp)                             # (H, S, A), broadcast over the runs
     rows = np.arange(runs)
 
     def choose(k, counts, rng):
-        q = np.where(allowed, Q[:, :H], -np.inf)
+        q = np.where(mdp.allowed, Q[:, :H], -np.inf)
         greedy = q >= q.max(axis=-1, keepdims=True) - 1e-12
         return epsilon * uniform + (1 - epsilon) * greedy / greedy.sum(axis=-1, keepdims=True)
 
@@ -370,9 +369,9 @@ def epsilon_greedy_q_learning(mdp: FiniteMDP, episodes: int, runs: int, rng, *, 
                 nxt = np.zeros(runs)
             else:
                 nxt = np.where(mdp.allowed[t + 1, s2], Q[rows, t + 1, s2], -np.inf).max(axis=-1)
-            visits[rows, t, s[:, t], a[:, t]] += 1
-            step = 1.0 / visits[rows, t, s[:, t], a[:, t]]
-            Q[rows, t, s[:, t], a[:, t]] += step * (r[:, t] + nxt - Q[rows, t, s[:, t], a[:, t]])
+            visited = (rows, t, s[:, t], a[:, t])              # one (t, s, a) entry per run
+            visits[visited] += 1
+            Q[visited] += (1.0 / visits[visited]) * (r[:, t] + nxt - Q[visited])
 
     return _episodes(mdp, episodes, runs, rng, choose, target_state,
                      f"epsilon-greedy Q-learning(epsilon={epsilon}, initial_value={initial_value})", learn)
@@ -396,8 +395,8 @@ def _episodes(mdp: FiniteMDP, episodes, runs, rng, choose, target_state, method,
     """Run E episodes on R runs: ``choose(k, counts, rng) -> pi (R, H, S, A)``, then play and record."""
     if not mdp.stationary:
         raise ValueError("exploration needs an MDP with a stationary kernel (the kernel is what is learned)")
-    episodes = _positive_int(episodes, "episodes")
-    runs = _positive_int(runs, "runs")
+    episodes = positive_int(episodes, "episodes")
+    runs = positive_int(runs, "runs")
     S, A = mdp.n_states, mdp.n_actions
     target = S - 1 if target_state is None else target_state
     if int(target) != target or not 0 <= target < S:
@@ -430,7 +429,7 @@ def _kernels(kernels, mdp: FiniteMDP) -> np.ndarray:
     S, A = mdp.n_states, mdp.n_actions
     if kernels.ndim != 4 or kernels.shape[1:] != (S, A, S):
         raise ValueError(f"kernels must have shape (R, {S}, {A}, {S}), got {kernels.shape}")
-    if np.any(~np.isfinite(kernels)) or np.any(kernels < 0) or np.any(np.abs(kernels.sum(-1) - 1) > 1e-9):
+    if np.any(~np.isfinite(kernels)) or np.any(kernels < 0) or np.any(np.abs(kernels.sum(-1) - 1) > ROW_SUM_TOL):
         raise ValueError("kernels must hold probability rows (nonnegative, summing to 1)")
     return kernels
 
@@ -449,14 +448,8 @@ def _randomized(policies, mdp: FiniteMDP) -> np.ndarray:
     elif arr.ndim != 4 or arr.shape[1:] != (H, S, A):
         raise ValueError(f"policies must have shape (R, {H}, {S}) (ints) or (R, {H}, {S}, {A}), got {arr.shape}")
     arr = arr.astype(np.float64)
-    if np.any(~np.isfinite(arr)) or np.any(arr < 0) or np.any(np.abs(arr.sum(-1) - 1) > 1e-9):
+    if np.any(~np.isfinite(arr)) or np.any(arr < 0) or np.any(np.abs(arr.sum(-1) - 1) > ROW_SUM_TOL):
         raise ValueError("randomized policies must hold probability rows")
     if np.any(arr[:, ~mdp.allowed] > 0):
         raise ValueError("a policy gives positive probability to a forbidden action")
     return arr
-
-
-def _positive_int(value, what: str) -> int:
-    if isinstance(value, bool) or int(value) != value or value < 1:
-        raise ValueError(f"{what} must be a positive integer, got {value!r}")
-    return int(value)

@@ -35,6 +35,9 @@ from typing import Sequence
 
 import numpy as np
 
+from .checks import as_generator
+from .simulate import inverse_cdf_table
+
 __all__ = ["regret_matching_strategy", "expected_payoff", "duality_gap", "MatrixGameResult", "regret_matching",
            "GameTree", "kuhn_poker", "uniform_profile", "CFR_VARIANTS", "cfr", "cfr_curve", "CFRCurve",
            "expected_value", "BestResponse", "best_response", "exploitability", "KUHN_VALUE"]
@@ -44,11 +47,6 @@ KUHN_VALUE = -1.0 / 18.0
 
 #: Variants accepted by :func:`cfr`.
 CFR_VARIANTS = ("vanilla", "plus")
-
-
-def _as_rng(rng):
-    return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-
 
 def _check_iterations(iterations) -> int:
     if isinstance(iterations, bool) or int(iterations) != iterations or iterations < 1:
@@ -187,7 +185,7 @@ def regret_matching(payoff_matrix, iterations, rng=None) -> MatrixGameResult:
     A = _check_matrix(payoff_matrix)
     T = _check_iterations(iterations)
     m, n = A.shape
-    gen = None if rng is None else _as_rng(rng)
+    gen = None if rng is None else as_generator(rng)
     draws = None if gen is None else gen.random((T, 2))
     uniform_x, uniform_y = np.full(m, 1.0 / m), np.full(n, 1.0 / n)
     Rx, Ry = np.zeros(m), np.zeros(n)
@@ -200,8 +198,8 @@ def regret_matching(payoff_matrix, iterations, rng=None) -> MatrixGameResult:
             u_row = A @ y                       # payoff of each row against y
             u_col = -(x @ A)                    # column player's payoff of each column against x
         else:                                   # inverse-CDF draws of one action per player
-            i = min(int(np.searchsorted(np.cumsum(x), draws[k, 0], side="right")), m - 1)
-            j = min(int(np.searchsorted(np.cumsum(y), draws[k, 1], side="right")), n - 1)
+            i = int(np.searchsorted(inverse_cdf_table(x), draws[k, 0], side="right"))
+            j = int(np.searchsorted(inverse_cdf_table(y), draws[k, 1], side="right"))
             u_row = A[:, j]
             u_col = -A[i, :]
         Rx += u_row - x @ u_row
@@ -333,15 +331,12 @@ class _Plan:
 
     def __init__(self, game: GameTree):
         K, N = game.infoset.shape
-        A = game.n_actions
         child = game.child
         self.parent = np.full(N, -1)
         self.parent_action = np.full(N, -1)
-        for n in range(N):
-            for a in range(A):
-                if child[n, a] >= 0:
-                    self.parent[child[n, a]] = n
-                    self.parent_action[child[n, a]] = a
+        nodes, actions = np.nonzero(child >= 0)
+        self.parent[child[nodes, actions]] = nodes
+        self.parent_action[child[nodes, actions]] = actions
         depth = np.zeros(N, dtype=np.int64)
         for n in range(1, N):
             depth[n] = depth[self.parent[n]] + 1
@@ -552,7 +547,7 @@ class _CFRState:
         if variant not in CFR_VARIANTS:
             raise ValueError(f"variant must be one of {CFR_VARIANTS}, got {variant!r}")
         self.game, self.variant = game, variant
-        self.rng = None if rng is None else _as_rng(rng)
+        self.rng = None if rng is None else as_generator(rng)
         self.regret = np.zeros((game.n_infosets, game.n_actions))
         self.strategy_sum = np.zeros((game.n_infosets, game.n_actions))
         self.t = 0

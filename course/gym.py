@@ -34,6 +34,7 @@ try:
 except ImportError as exc:
     raise ImportError("course.gym needs gymnasium: pip install 'cr15-course-kit[gym]'") from exc
 
+from .checks import constant_in_time
 from .mdp import ROW_SUM_TOL, FiniteMDP
 from .simulate import inverse_cdf_table
 
@@ -442,8 +443,7 @@ class MDPEnv(gymnasium.Env):
             raise ValueError(f"action {a} ({self.mdp.action_names[a]}) is forbidden in state {s} "
                              f"({self.mdp.state_names[s]}) at t={t}; see info['action_mask']")
         row = self.mdp.P[t, s, a]
-        cum = inverse_cdf_table(np.asarray(row)[None])[0]
-        nxt = int(np.searchsorted(cum, self.np_random.random(), side="right"))
+        nxt = int(np.searchsorted(inverse_cdf_table(row), self.np_random.random(), side="right"))
         reward = float(self.mdp.r[t, s, a, nxt])
         self._t, self._state, self._last_action = t + 1, nxt, a
         return nxt, reward, self._t == H, False, self._info(float(row[nxt]))
@@ -521,7 +521,8 @@ def toy_text_table(mdp: FiniteMDP) -> dict:
     Parameters
     ----------
     mdp : FiniteMDP
-        Its kernel and rewards must not depend on time.
+        Its kernel and rewards must not depend on time (they may be given as (H, S, A, S)
+        arrays whose slices are all equal).
 
     Returns
     -------
@@ -534,18 +535,17 @@ def toy_text_table(mdp: FiniteMDP) -> dict:
     AttributeError
         When the kernel or the rewards depend on time (a toy-text table describes one kernel).
     """
-    P0, r0 = np.asarray(mdp.P[0]), np.asarray(mdp.r[0])
-    if not mdp.stationary:
+    if not constant_in_time(mdp.P):
         raise AttributeError("a time-dependent MDP has no toy-text table P (its kernel depends on t)")
-    if mdp.r.strides[0] != 0 and not all(np.array_equal(mdp.r[t], r0) for t in range(mdp.horizon)):
+    if not constant_in_time(mdp.r):
         raise AttributeError("an MDP whose rewards depend on t has no toy-text table P")
+    P0, r0 = np.asarray(mdp.P[0]), np.asarray(mdp.r[0])
     S, A = mdp.n_states, mdp.n_actions
     s, a, s2 = np.nonzero(P0 > 0)  # lexicographic order: by (s, a), then next state
     entries = list(zip(P0[s, a, s2].tolist(), s2.tolist(), r0[s, a, s2].tolist(), [False] * s.size))
     bounds = np.searchsorted(s * A + a, np.arange(S * A + 1)).tolist()
     return {i: {j: entries[bounds[i * A + j]: bounds[i * A + j + 1]] for j in range(A)}
             for i in range(S)}
-
 
 def _check_index(value, n: int, what: str) -> int:
     if isinstance(value, np.ndarray) and value.ndim == 0:

@@ -34,7 +34,7 @@ from statistics import NormalDist
 import numpy as np
 
 from .mdp import ROW_SUM_TOL, FiniteMDP
-from .policies import as_randomized
+from .policies import as_randomized, uniform_policy
 
 __all__ = ["mean_estimate", "hoeffding_halfwidth", "hoeffding_interval", "hoeffding_sample_size",
            "clt_halfwidth", "clt_interval", "clt_sample_size", "RunningIntervals", "running_intervals",
@@ -92,6 +92,14 @@ def _samples(samples, what: str = "samples", minimum: int = 1) -> np.ndarray:
         index = tuple(int(i) for i in np.argwhere(~np.isfinite(x))[0])
         raise ValueError(f"{what} has a non-finite entry {x[index]} at index {index}")
     return x
+
+
+def _check_bounded(x: np.ndarray, lo: float, hi: float) -> None:
+    outside = (x < lo) | (x > hi)
+    if outside.any():
+        index = tuple(int(i) for i in np.argwhere(outside)[0])
+        raise ValueError(f"sample {x[index]} at index {index} lies outside [low, high] = [{lo}, {hi}]: "
+                         "Hoeffding's inequality needs variables bounded by low and high")
 
 
 def _scalar(x):
@@ -186,11 +194,7 @@ def hoeffding_interval(samples, low, high, delta):
     """
     x = _samples(samples)
     lo, hi = _range(low, high)
-    outside = (x < lo) | (x > hi)
-    if outside.any():
-        index = tuple(int(i) for i in np.argwhere(outside)[0])
-        raise ValueError(f"sample {x[index]} at index {index} lies outside [low, high] = [{lo}, {hi}]: "
-                         "Hoeffding's inequality needs variables bounded by low and high")
+    _check_bounded(x, lo, hi)
     half = hoeffding_halfwidth(x.shape[0], delta, lo, hi)
     mean = x.mean(axis=0)
     return _scalar(mean - half), _scalar(mean + half)
@@ -290,7 +294,7 @@ def clt_interval(samples, level=0.95):
     x = _samples(samples, minimum=2)
     level = _probability_level(level, "level")
     mean = x.mean(axis=0)
-    half = _z(level) * x.std(axis=0, ddof=1) / math.sqrt(x.shape[0])
+    half = clt_halfwidth(x.std(axis=0, ddof=1), x.shape[0], level)
     return _scalar(mean - half), _scalar(mean + half)
 
 
@@ -391,9 +395,7 @@ def running_intervals(samples, low, high, delta, sizes=None) -> RunningIntervals
         raise ValueError(f"samples must be one-dimensional, got shape {x.shape}")
     lo, hi = _range(low, high)
     delta = _probability_level(delta, "delta")
-    if np.any((x < lo) | (x > hi)):
-        i = int(np.argmax((x < lo) | (x > hi)))
-        raise ValueError(f"sample {x[i]} at index {i} lies outside [low, high] = [{lo}, {hi}]")
+    _check_bounded(x, lo, hi)
     N = x.shape[0]
     if sizes is None:
         n = np.arange(2, N + 1)
@@ -410,7 +412,7 @@ def running_intervals(samples, low, high, delta, sizes=None) -> RunningIntervals
     mean = x[0] + s1 / n
     var = np.maximum(s2 - s1 ** 2 / n, 0.0) / (n - 1)
     h_half = hoeffding_halfwidth(n, delta, lo, hi)
-    c_half = _z(1.0 - delta) * np.sqrt(var / n)
+    c_half = clt_halfwidth(np.sqrt(var), n, 1.0 - delta)
     return RunningIntervals(n, mean, mean - h_half, mean + h_half, mean - c_half, mean + c_half)
 
 
@@ -447,9 +449,7 @@ def epsilon_greedy(mdp: FiniteMDP, policy, epsilon) -> np.ndarray:
         raise ValueError(f"epsilon must be a number in [0, 1], got {epsilon!r}") from None
     if not 0.0 <= eps <= 1.0:
         raise ValueError(f"epsilon must lie in [0, 1], got {epsilon!r}")
-    pi = as_randomized(mdp, policy)
-    allowed = mdp.allowed.astype(np.float64)
-    return (1.0 - eps) * pi + eps * allowed / allowed.sum(-1, keepdims=True)
+    return (1.0 - eps) * as_randomized(mdp, policy) + eps * uniform_policy(mdp)
 
 
 def _policy_table(policy, what: str) -> np.ndarray:

@@ -52,8 +52,9 @@ from typing import Callable
 
 import numpy as np
 
+from .checks import as_generator
 from .distribution import Distribution, merge_close_values
-from .dp import evaluate, occupation_measures
+from .dp import _q_unmasked, evaluate, occupation_measures
 from .laws import return_distribution
 from .mdp import FiniteMDP
 from .simulate import simulate
@@ -99,14 +100,6 @@ def _check_count(n, what: str = "n", minimum: int = 1) -> int:
     if isinstance(n, bool) or not isinstance(n, (numbers.Integral, np.integer)) or n < minimum:
         raise ValueError(f"{what} must be an integer >= {minimum}, got {n!r}")
     return int(n)
-
-
-def _rng(rng) -> np.random.Generator:
-    if isinstance(rng, np.random.Generator):
-        return rng
-    if rng is None or isinstance(rng, bool) or not isinstance(rng, (numbers.Integral, np.integer)):
-        raise ValueError(f"rng must be a numpy.random.Generator or an int seed, got {rng!r}")
-    return np.random.default_rng(rng)
 
 
 # ---------------------------------------------------------------------------- the policy
@@ -198,8 +191,9 @@ def exact_gradient(mdp: FiniteMDP, theta) -> np.ndarray:
     V = evaluate(mdp, pi)
     advantage = np.empty((H, S, A))
     for t in range(H):
-        q = (mdp.P[t].reshape(S * A, S) @ V[t + 1]).reshape(S, A) + mdp.expected_reward[t]
-        np.subtract(q, V[t][:, None], out=advantage[t])
+        # forbidden actions keep a finite Q here: their occupation measure 0 then zeroes them
+        _q_unmasked(mdp, t, V[t + 1], out=advantage[t])
+        advantage[t] -= V[t][:, None]
     return occupation_measures(mdp, pi) * advantage
 
 
@@ -417,7 +411,7 @@ def reinforce_gradient(mdp: FiniteMDP, theta, n: int, rng, baseline="value",
     """
     n = _check_count(n)
     pi = _policy(mdp, theta)
-    traj = simulate(mdp, pi, n, _rng(rng))
+    traj = simulate(mdp, pi, n, as_generator(rng))
     if reward_to_go:
         to_go = np.cumsum(traj.rewards[:, ::-1], axis=1)[:, ::-1]
     else:
@@ -459,7 +453,7 @@ def cvar_gradient(mdp: FiniteMDP, theta, alpha, n: int, rng) -> GradientEstimate
     alpha = _check_alpha(alpha)
     n = _check_count(n)
     pi = _policy(mdp, theta)
-    traj = simulate(mdp, pi, n, _rng(rng))
+    traj = simulate(mdp, pi, n, as_generator(rng))
     empirical = Distribution.from_samples(traj.returns)
     q = float(empirical.value_at_risk(alpha))
     tail = np.minimum(traj.returns - q, 0.0) / alpha
@@ -532,7 +526,7 @@ def gradient_ascent(mdp: FiniteMDP, steps: int, step_size: float, theta0=None, e
         alpha = _check_alpha(alpha)
     if callable(estimator):
         step = estimator
-        rng = None if rng is None else _rng(rng)
+        rng = None if rng is None else as_generator(rng)
     elif estimator == "exact":
         def step(th, gen):
             return exact_gradient(mdp, th)
@@ -544,7 +538,7 @@ def gradient_ascent(mdp: FiniteMDP, steps: int, step_size: float, theta0=None, e
             return exact_cvar_gradient(mdp, th, alpha)
     elif estimator in ("reinforce", "cvar"):
         n = _check_count(n)
-        rng = _rng(rng)
+        rng = as_generator(rng)
         if estimator == "cvar" and alpha is None:
             raise ValueError("the 'cvar' estimator needs alpha")
 

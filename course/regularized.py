@@ -44,16 +44,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dp import _check_time, _check_values, _q_unmasked, evaluate
+from .dp import TIE_RTOL, _check_time, _check_values, _q_unmasked, evaluate
 from .mdp import FiniteMDP
 from .policies import as_randomized, uniform_policy
 
 __all__ = ["SoftSolution", "soft_value", "gibbs_policy", "soft_bellman_backup", "soft_backward_induction",
            "regularized_value", "policy_kl", "TIE_RTOL"]
-
-#: At ``tau = 0``, actions whose score is within ``TIE_RTOL * (1 + max|q|)`` of the best score of
-#: the reference's support are tied and share the mass in proportion to the reference.
-TIE_RTOL = 1e-10
 
 
 @dataclass(frozen=True, eq=False)
@@ -153,7 +149,7 @@ def soft_value(q, tau, reference) -> np.ndarray:
     if tau == 0.0:
         return best
     if tau == math.inf:
-        return np.where(support, ref * np.where(support, q, 0.0), 0.0).sum(-1)
+        return (ref * np.where(support, q, 0.0)).sum(-1)   # ref is 0 off its support
     z = np.where(support, ref * np.exp((qs - best[..., None]) / tau), 0.0).sum(-1)
     return best + tau * np.log(z)
 
@@ -166,8 +162,10 @@ def gibbs_policy(q, tau, reference) -> np.ndarray:
     q, reference : array_like, shape (..., A)
         As in :func:`soft_value`.
     tau : float
-        ``0`` gives the reference conditioned on the best actions of its support (ties within
-        ``TIE_RTOL``), ``inf`` the reference itself.
+        ``0`` gives the reference conditioned on the best actions of its support, ``inf`` the
+        reference itself.  At ``tau = 0``, actions whose score is within
+        ``TIE_RTOL * (1 + max|q|)`` of the best score of the support (:data:`course.dp.TIE_RTOL`)
+        are tied and share the mass in proportion to the reference.
 
     Returns
     -------
@@ -328,6 +326,6 @@ def regularized_value(mdp: FiniteMDP, policy, tau, reference=None) -> np.ndarray
         bad_next = (mdp.P[t].reshape(S * mdp.n_actions, S) @ (~np.isfinite(V[t + 1])).astype(float)) > 0
         q = np.where(bad_next.reshape(S, -1), -np.inf, q)
         played = pi[t] > 0
-        V[t] = np.where(played, pi[t] * np.where(played, q, 0.0), 0.0).sum(-1)
+        V[t] = (pi[t] * np.where(played, q, 0.0)).sum(-1)
         V[t] = np.where((played & ~np.isfinite(q)).any(-1), -np.inf, V[t]) - penalty[t]
     return V

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .checks import as_generator
 from .mdp import FiniteMDP
 from .policies import HistoryPolicy, as_deterministic, as_randomized, is_history_dependent
 
@@ -136,15 +137,6 @@ def next_states(mdp: FiniteMDP, t: int, states, actions, u) -> np.ndarray:
     cum = inverse_cdf_table(mdp.P[t].reshape(S * A, S))
     return sample_rows(cum, states * A + actions, u)
 
-
-def _rng(rng) -> np.random.Generator:
-    if isinstance(rng, np.random.Generator):
-        return rng
-    if rng is None:
-        raise ValueError("simulate needs an explicit rng (a numpy.random.Generator or an int seed)")
-    return np.random.default_rng(rng)
-
-
 def simulate(mdp: FiniteMDP, policy, n: int, rng, initial_state=None) -> Trajectories:
     """Simulate ``n`` independent trajectories of ``policy`` from ``mu`` (Theorem 1.14).
 
@@ -170,7 +162,7 @@ def simulate(mdp: FiniteMDP, policy, n: int, rng, initial_state=None) -> Traject
     n = int(n)
     if n < 1:
         raise ValueError(f"n must be a positive number of trajectories, got {n}")
-    rng = _rng(rng)
+    rng = as_generator(rng)
     H, S, A = mdp.horizon, mdp.n_states, mdp.n_actions
     # time-major while simulating (each step writes one contiguous row), transposed at the end
     states = np.empty((H + 1, n), dtype=np.int64)

@@ -45,10 +45,11 @@ import numbers
 from dataclasses import dataclass
 import numpy as np
 
+from .checks import as_generator, constant_in_time, positive_int
 from .discounted import policy_evaluation, policy_iteration
 from .distribution import QUANTILE_TOL
 from .dp import backward_induction, evaluate, state_marginals
-from .laws import return_distribution_table
+from .laws import _law_step
 from .mdp import FiniteMDP
 from .montecarlo import clt_halfwidth
 from .policies import as_randomized, uniform_policy
@@ -302,7 +303,7 @@ class QuantileEstimates:
 
 def quantile_levels(n_quantiles: int) -> np.ndarray:
     """The levels ``(2i - 1) / (2n)``, i = 1..n, midpoints of n equal slices of (0, 1), shape (n,)."""
-    n = _positive_int(n_quantiles, "n_quantiles")
+    n = positive_int(n_quantiles, "n_quantiles")
     return (2.0 * np.arange(1, n + 1) - 1.0) / (2.0 * n)
 
 
@@ -314,26 +315,6 @@ def _real(x, what: str) -> float:
         raise ValueError(f"{what} must be a finite real number, got {x!r}")
     return float(x)
 
-
-def _positive_int(x, what: str) -> int:
-    if isinstance(x, bool) or not isinstance(x, (numbers.Integral, np.integer)) or x < 1:
-        raise ValueError(f"{what} must be a positive integer, got {x!r}")
-    return int(x)
-
-
-def _rng(rng) -> np.random.Generator:
-    if isinstance(rng, np.random.Generator):
-        return rng
-    if rng is None or isinstance(rng, bool) or not isinstance(rng, (numbers.Integral, np.integer)):
-        raise ValueError(f"rng must be a numpy.random.Generator or an int seed, got {rng!r}")
-    return np.random.default_rng(int(rng))
-
-
-def _constant_in_time(arr: np.ndarray) -> bool:
-    """Whether an (H, ...) array is the same at every time (a broadcast view always is)."""
-    return arr.strides[0] == 0 or bool(np.array_equal(arr, np.broadcast_to(arr[0], arr.shape)))
-
-
 def _gamma(mdp: FiniteMDP, gamma) -> float:
     """Check the discount; a discounted setting needs a stationary MDP."""
     gamma = _real(gamma, "gamma")
@@ -343,9 +324,9 @@ def _gamma(mdp: FiniteMDP, gamma) -> float:
         if not mdp.stationary:
             raise ValueError("a discounted setting (gamma < 1) needs a stationary MDP; "
                              "this one has a time-dependent kernel")
-        if not _constant_in_time(mdp.r):
+        if not constant_in_time(mdp.r):
             raise ValueError("a discounted setting (gamma < 1) needs time-independent rewards")
-        if not _constant_in_time(mdp.allowed):
+        if not constant_in_time(mdp.allowed):
             raise ValueError("a discounted setting (gamma < 1) needs time-independent admissible actions")
     return gamma
 
@@ -354,7 +335,7 @@ def _policy(mdp: FiniteMDP, policy, discounted: bool) -> np.ndarray:
     """Action probabilities (H, S, A), or (1, S, A) for a discounted stream."""
     pi = as_randomized(mdp, policy)
     if discounted:
-        if not _constant_in_time(pi):
+        if not constant_in_time(pi):
             raise ValueError("a discounted setting (gamma < 1) needs a stationary policy, "
                              "the same at every time")
         return np.ascontiguousarray(pi[:1])
@@ -366,7 +347,7 @@ def _checkpoints(checkpoints, episodes: int) -> np.ndarray:
     if checkpoints is None:
         checkpoints = DEFAULT_CHECKPOINTS
     if isinstance(checkpoints, (numbers.Integral, np.integer)) and not isinstance(checkpoints, bool):
-        k = _positive_int(checkpoints, "checkpoints (a number of points)")
+        k = positive_int(checkpoints, "checkpoints (a number of points)")
         points = np.linspace(0, episodes, min(k, episodes) + 1).round().astype(np.int64)
     else:
         points = np.asarray(checkpoints)
@@ -490,13 +471,13 @@ def _epsilon_greedy(q: np.ndarray, allowed, eps: np.ndarray, rng: np.random.Gene
 
 
 def _layout(mdp: FiniteMDP, gamma: float):
-    """(discounted, number of estimate rows, number of learned rows, row of time t, row of time t+1).
+    """(discounted, number of estimate rows, number of learned rows).
 
     Finite horizon: rows 0..H, the last one (terminal, 0) never learned.  Discounted: one row.
     """
     if gamma < 1.0:
-        return True, 1, 1, (lambda t: 0), (lambda t: 0)
-    return False, mdp.horizon + 1, mdp.horizon, (lambda t: t), (lambda t: t + 1)
+        return True, 1, 1
+    return False, mdp.horizon + 1, mdp.horizon
 
 
 class _Offsets:
@@ -519,12 +500,64 @@ def _visits(counts: np.ndarray, learned: int, discounted: bool) -> np.ndarray:
     return counts[:, 0] if discounted else np.ascontiguousarray(counts[:, :learned])
 
 
+class _Evaluation:
+    """The transitions of policy evaluation for TD(0) and quantile TD, with their visit counts.
+
+    ``visit(i, s)`` plays the policy (H or 1, S, A) from the states s (R,) of the R runs at row
+    i (the model's time), counts the visit of (i, s) and returns the flat offsets of (i, s) in
+    tables shaped (R, rows, S, ...), the next states, the rewards and the step sizes, all (R,).
+    ``counts`` (R, rows, S) holds the visits so far.
+    """
+
+    def __init__(self, mdp: FiniteMDP, pi: np.ndarray, discounted: bool, R: int, rows: int,
+                 rate, rng: np.random.Generator):
+        self.model = _Model(mdp, 1 if discounted else mdp.horizon)
+        self.at = _Offsets(R, rows, mdp.n_states)
+        self.counts = np.zeros((R, rows, mdp.n_states), dtype=np.int64)
+        self._act, self._rate, self._rng = _MarkovActions(pi), rate, rng
+        self._flat = self.counts.reshape(-1)
+
+    def visit(self, i: int, s: np.ndarray):
+        a = self._act(i, s, self._rng)
+        s2, rew = self.model.step(i, s, a, self._rng)
+        here = self.at(i, s)
+        self._flat[here] += 1
+        return here, s2, rew, self._rate(self._flat[here])
+
+
 def _common(mdp, episodes, rng, runs, gamma):
     if not isinstance(mdp, FiniteMDP):
         raise ValueError(f"mdp must be a FiniteMDP, got {type(mdp).__name__}")
-    episodes = _positive_int(episodes, "episodes")
-    runs = _positive_int(runs, "runs")
-    return episodes, _rng(rng), runs, _gamma(mdp, gamma)
+    episodes = positive_int(episodes, "episodes")
+    runs = positive_int(runs, "runs")
+    return episodes, as_generator(rng), runs, _gamma(mdp, gamma)
+
+
+def _run(model: _Model, H: int, discounted: bool, R: int, episodes: int, rng: np.random.Generator,
+         points: np.ndarray, record, step, start=None) -> None:
+    """The time loop shared by every algorithm of this module.
+
+    Each of the ``episodes`` episodes makes H transitions for the R runs: from initial states
+    drawn from ``mu`` (finite horizon), or continuing the one stream started at the first
+    episode (discounted).  ``start(s)`` sees the initial states (R,) of every episode (of the
+    stream); ``step(i, j, s)`` makes the transitions from the states s (R,) at row i of the
+    estimates (which is also the model's time), j being the row of the next time, updates the
+    estimates and returns the next states (R,); ``record(k)`` stores the errors at checkpoint k,
+    after ``points[k]`` episodes (``record(0)`` before any).
+    """
+    rows = [(0, 0)] * H if discounted else [(t, t + 1) for t in range(H)]
+    record(0)
+    k = 1
+    for episode in range(1, episodes + 1):
+        if episode == 1 or not discounted:
+            s = model.initial(R, rng)
+            if start is not None:
+                start(s)
+        for i, j in rows:
+            s = step(i, j, s)
+        if episode == points[k]:
+            record(k)
+            k += 1
 
 
 # ------------------------------------------------------------------------------- TD(0)
@@ -566,8 +599,8 @@ def td0(mdp: FiniteMDP, policy, episodes: int, rng, runs: int = 1,
         ``V`` (R, H+1, S) or (R, S), the exact values and the learning curve.
     """
     episodes, rng, R, gamma = _common(mdp, episodes, rng, runs, gamma)
-    step = _as_schedule(step_size, "step_size", positive=True)
-    discounted, rows, learned, row, nxt = _layout(mdp, gamma)
+    rate = _as_schedule(step_size, "step_size", positive=True)
+    discounted, rows, learned = _layout(mdp, gamma)
     pi = _policy(mdp, policy, discounted)
     points = _checkpoints(checkpoints, episodes)
     H, S = mdp.horizon, mdp.n_states
@@ -576,37 +609,25 @@ def td0(mdp: FiniteMDP, policy, episodes: int, rng, runs: int = 1,
     exact_rows = exact[None] if discounted else exact
     V = np.zeros((R, rows, S))
     V[:, :learned] = _real(initial_value, "initial_value")
-    visits = np.zeros((R, rows, S), dtype=np.int64)
-    model, act, at = _Model(mdp, 1 if discounted else H), _MarkovActions(pi), _Offsets(R, rows, S)
-    V_flat, visits_flat = V.reshape(-1), visits.reshape(-1)
-
-    def error():
-        return _weighted_rms(V - exact_rows, weights)
+    walk = _Evaluation(mdp, pi, discounted, R, rows, rate, rng)
+    V_flat = V.reshape(-1)
 
     errors = np.empty((R, points.size))
-    errors[:, 0] = error()
-    k = 1
-    s = model.initial(R, rng)
-    for episode in range(1, episodes + 1):
-        if not discounted:
-            s = model.initial(R, rng)
-        for t in range(H):
-            tt = 0 if discounted else t
-            a = act(tt, s, rng)
-            s2, rew = model.step(tt, s, a, rng)
-            here = at(row(t), s)
-            visits_flat[here] += 1
-            alpha = step(visits_flat[here])
-            current = V_flat[here]
-            V_flat[here] = current + alpha * (rew + gamma * V_flat[at(nxt(t), s2)] - current)
-            s = s2
-        if episode == points[k]:
-            errors[:, k] = error()
-            k += 1
+
+    def record(k):
+        errors[:, k] = _weighted_rms(V - exact_rows, weights)
+
+    def step(i, j, s):
+        here, s2, rew, alpha = walk.visit(i, s)
+        current = V_flat[here]
+        V_flat[here] = current + alpha * (rew + gamma * V_flat[walk.at(j, s2)] - current)
+        return s2
+
+    _run(walk.model, H, discounted, R, episodes, rng, points, record, step)
     curve = LearningCurve(points, errors, "root mean square of V - V^pi weighted by the policy's "
                           + ("discounted occupancy" if discounted else "state marginals over times"))
     return ValueEstimates(V=V[:, 0] if discounted else V, exact=exact, curve=curve,
-                          visits=_visits(visits, learned, discounted), gamma=gamma)
+                          visits=_visits(walk.counts, learned, discounted), gamma=gamma)
 
 
 # ----------------------------------------------------------------- SARSA, Q-learning
@@ -615,10 +636,7 @@ def _optimal(mdp: FiniteMDP, gamma: float, discounted: bool):
     """(exact Q with -inf on forbidden actions, optimal value from mu, error weights (rows, S, A))."""
     uniform = uniform_policy(mdp)
     weights = _weights(mdp, uniform[:1] if discounted else uniform, gamma, discounted, pairs=True)
-    if discounted:
-        sol = policy_iteration(mdp, gamma)
-        return np.array(sol.Q), sol.value, weights
-    sol = backward_induction(mdp)
+    sol = policy_iteration(mdp, gamma) if discounted else backward_induction(mdp)
     return np.array(sol.Q), sol.value, weights
 
 
@@ -642,9 +660,9 @@ def _control(mdp, episodes, rng, runs, step_size, epsilon, gamma, checkpoints, i
              on_policy: bool) -> ControlEstimates:
     """Shared loop of SARSA (on_policy) and Q-learning."""
     episodes, rng, R, gamma = _common(mdp, episodes, rng, runs, gamma)
-    step = _as_schedule(step_size, "step_size", positive=True)
+    rate = _as_schedule(step_size, "step_size", positive=True)
     explore = _as_schedule(epsilon, "epsilon", positive=False)
-    discounted, rows, learned, row, nxt = _layout(mdp, gamma)
+    discounted, rows, learned = _layout(mdp, gamma)
     points = _checkpoints(checkpoints, episodes)
     H, S, A = mdp.horizon, mdp.n_states, mdp.n_actions
     exact_Q, optimal_value, weights = _optimal(mdp, gamma, discounted)
@@ -670,48 +688,51 @@ def _control(mdp, episodes, rng, runs, step_size, epsilon, gamma, checkpoints, i
         eps = explore(state_flat[here])
         return _epsilon_greedy(Q_rows[here], allowed_rows[i * S + s] if masked else None, eps, rng)
 
+    def update(i, s, a, target):
+        """Move Q[i, s, a] (of each run) toward the targets (R,)."""
+        pair = at(i, s) * A + a
+        pair_flat[pair] += 1
+        alpha = rate(pair_flat[pair])
+        current = Q_flat[pair]
+        Q_flat[pair] = current + alpha * (target - current)
+
+    if on_policy:
+        a = None  # the action chosen in the current states, carried from one step to the next
+
+        def start(s):
+            nonlocal a
+            a = choose(0, s)
+
+        def step(i, j, s):
+            nonlocal a
+            s2, rew = model.step(i, s, a, rng)
+            if not discounted and j == H:  # after the last decision: no next action, target r
+                a2, follow = None, 0.0
+            else:
+                a2 = choose(j, s2)
+                follow = Q_flat[at(j, s2) * A + a2]
+            update(i, s, a, rew + gamma * follow)
+            a = a2
+            return s2
+    else:
+        start = None
+
+        def step(i, j, s):
+            a = choose(i, s)
+            s2, rew = model.step(i, s, a, rng)
+            follow = Q_rows[at(j, s2)]
+            if masked:
+                follow = follow + penalty_rows[j * S + s2]
+            update(i, s, a, rew + gamma * follow.max(axis=1))
+            return s2
+
     def record(k):
         errors[:, k] = _weighted_rms(Q - exact_rows, weights)
         gaps[:, k] = optimal_value - _greedy_values(mdp, Q + penalty, gamma, discounted)
 
     errors = np.empty((R, points.size))
     gaps = np.empty((R, points.size))
-    record(0)
-    k = 1
-    s = model.initial(R, rng)
-    a = choose(row(0), s) if on_policy else None
-    for episode in range(1, episodes + 1):
-        if not discounted:
-            s = model.initial(R, rng)
-            a = choose(0, s) if on_policy else None
-        for t in range(H):
-            tt = 0 if discounted else t
-            i, j = row(t), nxt(t)
-            if not on_policy:
-                a = choose(i, s)
-            s2, rew = model.step(tt, s, a, rng)
-            last = not discounted and t == H - 1
-            if on_policy:
-                if last:
-                    a2, follow = None, 0.0
-                else:
-                    a2 = choose(j, s2)
-                    follow = Q_flat[at(j, s2) * A + a2]
-            elif masked:
-                follow = (Q_rows[at(j, s2)] + penalty_rows[j * S + s2]).max(axis=1)
-            else:
-                follow = Q_rows[at(j, s2)].max(axis=1)
-            pair = at(i, s) * A + a
-            pair_flat[pair] += 1
-            alpha = step(pair_flat[pair])
-            current = Q_flat[pair]
-            Q_flat[pair] = current + alpha * (rew + gamma * follow - current)
-            s = s2
-            if on_policy:
-                a = a2
-        if episode == points[k]:
-            record(k)
-            k += 1
+    _run(model, H, discounted, R, episodes, rng, points, record, step, start)
     final = (Q + penalty)[:, :learned]
     policy = np.argmax(final, axis=3)
     curve = LearningCurve(points, errors, "root mean square of Q - Q* weighted by the uniform policy's "
@@ -793,11 +814,16 @@ def sarsa(mdp: FiniteMDP, episodes: int, rng, runs: int = 1, step_size=Polynomia
 # ------------------------------------------------------------------------- quantile TD
 
 def _exact_quantiles(mdp: FiniteMDP, policy, taus: np.ndarray) -> np.ndarray:
-    """Quantiles F^{-1}(taus) of the reward-to-go law from every (t, s), shape (H+1, S, n)."""
+    """Quantiles F^{-1}(taus) of the reward-to-go law from every (t, s), shape (H+1, S, n).
+
+    The laws come from one backward pass of the distributional recursion, as in
+    :func:`course.laws.return_distribution_table`; ``policy`` is (H, S, A).
+    """
     H, S = mdp.horizon, mdp.n_states
     out = np.zeros((H + 1, S, taus.size))
-    for t in range(H):
-        support, probs = return_distribution_table(mdp, policy, t)
+    support, probs = np.zeros(1), np.ones((S, 1))      # the law of W_{H:H} = 0
+    for t in range(H - 1, -1, -1):
+        support, probs = _law_step(mdp, t, policy[t], support, probs)
         cdf = np.cumsum(probs, axis=1)
         reached = cdf[:, None, :] >= taus[None, :, None] - QUANTILE_TOL
         out[t] = support[np.argmax(reached, axis=2)]
@@ -860,16 +886,15 @@ def quantile_td(mdp: FiniteMDP, policy, episodes: int, rng, n_quantiles: int, ru
     episodes, rng, R, gamma = _common(mdp, episodes, rng, runs, gamma)
     taus = quantile_levels(n_quantiles)
     n = taus.size
-    step = _as_schedule(step_size, "step_size", positive=True)
-    discounted, rows, learned, row, nxt = _layout(mdp, gamma)
+    rate = _as_schedule(step_size, "step_size", positive=True)
+    discounted, rows, learned = _layout(mdp, gamma)
     pi = _policy(mdp, policy, discounted)
     points = _checkpoints(checkpoints, episodes)
     H, S = mdp.horizon, mdp.n_states
     theta = np.zeros((R, rows, S, n))
     theta[:, :learned] = _real(initial_value, "initial_value")
-    visits = np.zeros((R, rows, S), dtype=np.int64)
-    model, act, at = _Model(mdp, 1 if discounted else H), _MarkovActions(pi), _Offsets(R, rows, S)
-    theta_rows, visits_flat = theta.reshape(-1, n), visits.reshape(-1)
+    walk = _Evaluation(mdp, pi, discounted, R, rows, rate, rng)
+    theta_rows = theta.reshape(-1, n)
     exact = errors = None
     if not discounted:
         exact = _exact_quantiles(mdp, pi, taus)
@@ -880,29 +905,17 @@ def quantile_td(mdp: FiniteMDP, policy, episodes: int, rng, n_quantiles: int, ru
         if errors is not None:
             errors[:, k] = _weighted_rms(theta - exact, weights)
 
-    record(0)
-    k = 1
-    s = model.initial(R, rng)
-    for episode in range(1, episodes + 1):
-        if not discounted:
-            s = model.initial(R, rng)
-        for t in range(H):
-            tt = 0 if discounted else t
-            a = act(tt, s, rng)
-            s2, rew = model.step(tt, s, a, rng)
-            here = at(row(t), s)
-            visits_flat[here] += 1
-            alpha = step(visits_flat[here])
-            targets = rew[:, None] + gamma * theta_rows[at(nxt(t), s2)]        # (R, n)
-            current = theta_rows[here]                                         # (R, n)
-            below = (targets[:, None, :] < current[:, :, None]).mean(axis=2)   # (R, n)
-            theta_rows[here] = current + alpha[:, None] * (taus - below)
-            s = s2
-        if episode == points[k]:
-            record(k)
-            k += 1
+    def step(i, j, s):
+        here, s2, rew, alpha = walk.visit(i, s)
+        targets = rew[:, None] + gamma * theta_rows[walk.at(j, s2)]            # (R, n)
+        current = theta_rows[here]                                             # (R, n)
+        below = (targets[:, None, :] < current[:, :, None]).mean(axis=2)       # (R, n)
+        theta_rows[here] = current + alpha[:, None] * (taus - below)
+        return s2
+
+    _run(walk.model, H, discounted, R, episodes, rng, points, record, step)
     curve = None if errors is None else LearningCurve(
         points, errors, "root mean square of theta - F^{-1}(tau) over the levels, weighted by the "
                         "policy's state marginals over times")
     return QuantileEstimates(theta=theta[:, 0] if discounted else theta, taus=taus, exact=exact,
-                             curve=curve, visits=_visits(visits, learned, discounted), gamma=gamma)
+                             curve=curve, visits=_visits(walk.counts, learned, discounted), gamma=gamma)

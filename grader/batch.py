@@ -210,7 +210,9 @@ ROW_KEYS = frozenset({"schema", "student", "session", "job_key", "status", "mess
                       "isolation", "questions", "total", "max", "seconds"})
 
 
-def _result(session, student, job_key, status, message, isolation, questions, seconds=0.0):
+def result_row(session, student: str, job_key: str, status: str, message: str, isolation: str,
+               questions: dict, seconds: float = 0.0) -> dict:
+    """The result row of one submission, from its scores by question id (see :data:`ROW_KEYS`)."""
     return {"schema": RESULT_SCHEMA, "student": student, "session": session.session_id,
             "job_key": job_key, "status": status, "message": message, "isolation": isolation,
             "questions": questions,
@@ -225,11 +227,18 @@ def ungraded_row(session, student: str, job_key: str, status: str, message: str,
     ``transient`` marks a failure of the grading machinery, not of the submission: a rerun
     grades such a submission again instead of keeping the row.
     """
-    row = _result(session, student, job_key, status, message, isolation,
-                  _blank_questions(session, "not graded"))
+    row = result_row(session, student, job_key, status, message, isolation,
+                     _blank_questions(session, "not graded"))
     if transient:
         row["transient"] = True
     return row
+
+
+def ungraded_task_row(task, status: str, message: str, *, transient: bool = False) -> dict:
+    """:func:`ungraded_row` for a task of the batch (a tuple as in :func:`grade_one`)."""
+    student, _, _, _, job_key, session, _, settings, _ = task
+    return ungraded_row(session, student, job_key, status, message, settings.isolation,
+                        transient=transient)
 
 
 def compute_row(student: str, nb, note: str, job_key: str, session, reference: dict,
@@ -269,8 +278,8 @@ def compute_row(student: str, nb, note: str, job_key: str, session, reference: d
             questions[question.id] = {"points": float(points), "max": question.points,
                                       "message": message}
         message = "; ".join(filter(None, [note, result.message]))
-        return _result(session, student, job_key, result.status, message, result.isolation,
-                       questions, result.seconds)
+        return result_row(session, student, job_key, result.status, message,
+                          result.isolation, questions, result.seconds)
     except Exception as exc:  # one submission must never stop the batch
         return ungraded_row(session, student, job_key, "error",
                             f"the grader failed on this submission ({type(exc).__name__})",
@@ -326,52 +335,37 @@ def _pool(workers: int) -> futures.ProcessPoolExecutor:
                                        initializer=_worker_setup)
 
 
-def _graded(tasks: list, jobs: int, make_bar):
-    """Yield each task's result as it finishes, in this process or in ``jobs`` workers.
+def _graded(tasks: list, jobs: int, start_bar):
+    """Yield each task's written row as it finishes, in this process or in ``jobs`` workers.
 
-    ``make_bar()`` gives the progress bar, made once the workers are started (the bar's
-    monitor thread would otherwise forbid forking them).
+    ``start_bar()`` shows the progress bar (a second call does nothing); it is called once
+    the workers are started (the bar's monitor thread would otherwise forbid forking them).
     """
-    bar = None
-    try:
-        if jobs <= 1 or len(tasks) <= 1:
-            bar = make_bar()
-            for task in tasks:
-                row = grade_one(task)
-                bar.update(1)
+    if jobs <= 1 or len(tasks) <= 1:
+        start_bar()
+        for task in tasks:
+            yield grade_one(task)
+        return
+    pending = list(tasks)
+    suspects: dict[str, int] = {}
+    while pending:
+        with _pool(min(jobs, len(pending))) as pool:
+            running = {pool.submit(grade_one, task): task for task in pending}
+            pending = []
+            start_bar()
+            for future in futures.as_completed(running):
+                task = running[future]
+                try:
+                    row = future.result()
+                except futures.process.BrokenProcessPool:
+                    suspects[task[1]] = suspects.get(task[1], 0) + 1
+                    if suspects[task[1]] < 2:
+                        pending.append(task)
+                        continue
+                    row = ungraded_task_row(task, "killed", "the grader's worker process died "
+                                            "while grading this submission")
+                    write_row(task[8], task[1], row)
                 yield row
-            return
-        pending = list(tasks)
-        suspects: dict[str, int] = {}
-        while pending:
-            with _pool(min(jobs, len(pending))) as pool:
-                running = {pool.submit(grade_one, task): task for task in pending}
-                pending = []
-                bar = bar or make_bar()
-                for future in futures.as_completed(running):
-                    task = running[future]
-                    try:
-                        row = future.result()
-                    except futures.process.BrokenProcessPool:
-                        suspects[task[1]] = suspects.get(task[1], 0) + 1
-                        if suspects[task[1]] < 2:
-                            pending.append(task)
-                            continue
-                        row = _worker_died(task)
-                    bar.update(1)
-                    yield row
-    finally:
-        if bar is not None:
-            bar.close()
-
-
-def _worker_died(task) -> dict:
-    student, key, _, _, job_key, session, _, settings, results_dir = task
-    row = ungraded_row(session, student, job_key, "killed",
-                       "the grader's worker process died while grading this submission",
-                       settings.isolation)
-    write_row(results_dir, key, row)
-    return row
 
 
 # --------------------------------------------------------------------------- the batch
@@ -446,17 +440,17 @@ def grade_folder(session, submissions, out, *, jobs: int | None = None,
 
 @contextlib.contextmanager
 def _runner(scheduler: str | None, jobs: int):
-    """The function ``graded(tasks, make_bar)`` yielding each task's written row as it ends.
+    """The function ``graded(tasks, start_bar)`` yielding each task's written row as it ends.
 
     With a scheduler, the connection is made (or fails) here, before any work is done.
     """
     if scheduler is None:
-        yield lambda tasks, make_bar: _graded(tasks, jobs, make_bar)
+        yield lambda tasks, start_bar: _graded(tasks, jobs, start_bar)
         return
     from grader import cluster
 
     with cluster.connect(scheduler) as client:
-        yield lambda tasks, make_bar: cluster.graded_on_cluster(client, tasks, make_bar)
+        yield lambda tasks, start_bar: cluster.graded_on_cluster(client, tasks, start_bar)
 
 
 @contextlib.contextmanager
@@ -515,12 +509,21 @@ def _grade_locked(session, found, out, results_dir, settings, graded, force, cac
             tasks.append((entry.student, entry.key, read.nb, read.note, job_key, session,
                           reference, settings, str(results_dir)))
 
-    def make_bar():
-        return tqdm(total=len(found), initial=len(found) - len(tasks), unit="notebook",
-                    desc=f"grading {session.session_id}", disable=not progress)
+    bar = None
 
-    for row in graded(tasks, make_bar):
-        rows[row["student"]] = row
+    def start_bar():
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(total=len(found), initial=len(found) - len(tasks), unit="notebook",
+                       desc=f"grading {session.session_id}", disable=not progress)
+
+    try:
+        for row in graded(tasks, start_bar):
+            bar.update(1)
+            rows[row["student"]] = row
+    finally:
+        if bar is not None:
+            bar.close()
     shutil.rmtree(out / WORK_FOLDER, ignore_errors=True)
     ordered = [rows[s.student] for s in found]
     report.write_reports(session, ordered, out)

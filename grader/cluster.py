@@ -89,12 +89,13 @@ MISSING_DISTRIBUTED = ("grading on a cluster needs distributed: "
 # --------------------------------------------------------------------------- both sides
 
 def kit_fingerprint() -> dict:
-    """Hashes of the code that decides a grade: the ``course`` and ``grader`` sources."""
-    import grader
-    from grader import extract
+    """Hashes of the code that decides a grade: the ``course`` and ``grader`` sources.
 
-    return {"course": batch.library_fingerprint(), "grader": batch.sources_fingerprint(grader),
-            "extraction": extract.extraction_fingerprint()}
+    The grader's sources include the extraction code run in the kernels.
+    """
+    import grader
+
+    return {"course": batch.library_fingerprint(), "grader": batch.sources_fingerprint(grader)}
 
 
 def session_source(session) -> str:
@@ -206,12 +207,6 @@ def _row_problem(row: dict, session, student: str, job_key: str, isolation: str)
     keys = set(row)
     if not batch.ROW_KEYS <= keys or not keys <= batch.ROW_KEYS | {"transient"}:
         return "unexpected keys"
-    expected = {"schema": batch.RESULT_SCHEMA, "student": student, "job_key": job_key,
-                "session": session.session_id, "isolation": isolation,
-                "max": session.max_points}
-    for name, value in expected.items():
-        if row[name] != value or type(row[name]) is bool:
-            return f"a wrong {name}"
     if row["status"] not in STATUSES or not isinstance(row["message"], str):
         return "a wrong status or message"
     if row.get("transient", True) is not True:
@@ -227,9 +222,13 @@ def _row_problem(row: dict, session, student: str, job_key: str, isolation: str)
                 and _is_real(item["points"]) and 0 <= item["points"] <= question.points
                 and item["max"] == question.points and isinstance(item["message"], str)):
             return f"a wrong score for {question.id}"
-    total = round(sum(q["points"] for q in questions.values()), 6)
-    if not _is_real(row["total"]) or row["total"] != total:
-        return "a wrong total"
+    # The row this very task gives with these scores: the rest (schema, student, job key,
+    # session, isolation, total, max) must be exactly that.
+    expected = batch.result_row(session, student, job_key, row["status"], row["message"],
+                                isolation, questions, row["seconds"])
+    for name, value in expected.items():
+        if row[name] != value or type(row[name]) is bool:
+            return f"a wrong {name}"
     return ""
 
 
@@ -243,8 +242,7 @@ def accept_row(answer, task) -> dict:
     student, _, _, _, job_key, session, _, settings, _ = task
 
     def failed(message: str) -> dict:
-        return batch.ungraded_row(session, student, job_key, "error", f"not graded: {message}",
-                                  settings.isolation, transient=True)
+        return batch.ungraded_task_row(task, "error", f"not graded: {message}", transient=True)
 
     if not isinstance(answer, str):
         return failed("the worker did not answer with JSON text")
@@ -330,7 +328,7 @@ def _threads(client) -> int:
         return 0
 
 
-def graded_on_cluster(client, tasks: list, make_bar):
+def graded_on_cluster(client, tasks: list, start_bar):
     """Yield each task's row as its result arrives from the cluster, once written.
 
     Parameters
@@ -339,8 +337,8 @@ def graded_on_cluster(client, tasks: list, make_bar):
         Connected to the cluster (:func:`connect`).
     tasks : list of tuple
         Tasks of :mod:`grader.batch` (see :func:`task_json`).
-    make_bar : callable
-        Returns the tqdm progress bar, updated once per submission.
+    start_bar : callable
+        Shows the progress bar (called once, before any task is handed out).
 
     Notes
     -----
@@ -351,9 +349,8 @@ def graded_on_cluster(client, tasks: list, make_bar):
     every row already written is kept.
     """
     distributed = _distributed()
-    bar = make_bar()
+    start_bar()
     if not tasks:
-        bar.close()
         return
     if not _threads(client):
         warnings.warn("the Dask cluster has no workers yet: the submissions wait for some",
@@ -386,9 +383,8 @@ def graded_on_cluster(client, tasks: list, make_bar):
             try:
                 row = accept_row(future.result(), task)
             except distributed.KilledWorker:
-                row = batch.ungraded_row(task[5], task[0], task[4], "killed",
-                                         "the Dask worker grading this submission died, on "
-                                         "every attempt", task[7].isolation)
+                row = batch.ungraded_task_row(task, "killed", "the Dask worker grading this "
+                                              "submission died, on every attempt")
             except Exception as exc:
                 if client.status != "running":
                     raise batch.GradingError(
@@ -397,15 +393,12 @@ def graded_on_cluster(client, tasks: list, make_bar):
                 if attempts[task[1]] < 2:
                     submit(task)
                     continue
-                row = batch.ungraded_row(task[5], task[0], task[4], "error",
-                                         "not graded: the cluster could not run this "
-                                         f"submission ({type(exc).__name__}: {str(exc)[:200]})",
-                                         task[7].isolation, transient=True)
+                row = batch.ungraded_task_row(task, "error", "not graded: the cluster could "
+                                              f"not run this submission ({type(exc).__name__}: "
+                                              f"{str(exc)[:200]})", transient=True)
             batch.write_row(task[8], task[1], row)
-            bar.update(1)
             refill()
             yield row
     finally:
         if running:
             client.cancel(list(running))
-        bar.close()

@@ -163,8 +163,12 @@ def test_run_bandit_bookkeeping():
     # the index algorithms try every arm once first
     np.testing.assert_array_equal(np.sort(run.arms[:, :3], axis=1), np.tile(np.arange(3), (40, 1)))
     np.testing.assert_allclose(run.realized_regret[:, -1], 500 * 0.5 - run.rewards.sum(axis=1))
-    lo, hi = run.regret_band()
-    assert np.all(lo <= run.mean_regret) and np.all(run.mean_regret <= hi)
+    # the band is mean -/+ z s / sqrt(R), with s the sample standard deviation over the runs
+    lo, hi = run.regret_band(z=2.5)
+    mean = run.regret.sum(axis=0) / 40
+    s = np.sqrt(((run.regret - mean) ** 2).sum(axis=0) / 39)
+    np.testing.assert_allclose(lo, mean - 2.5 * s / np.sqrt(40), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(hi, mean + 2.5 * s / np.sqrt(40), rtol=1e-12, atol=1e-12)
 
 
 def test_outcomes_have_the_arm_means():
@@ -192,7 +196,8 @@ def test_klucb_regret_grows_logarithmically(klucb_run):
     a, b, r2 = log_fit(curve, 300, T_LONG)
     assert r2 >= 0.98
     assert C / 2 <= b <= 2 * C                     # the slope is that of the Lai-Robbins bound, within 2
-    # a straight line in T fits far worse, and ten times more pulls far less than double... triple the regret
+    # a straight line in T fits far worse, and ten times more pulls multiply the regret by less than
+    # sqrt(10), the factor of a sqrt(T) growth (a linear regret would be multiplied by 10)
     T = np.unique(np.geomspace(300, T_LONG, 25).astype(int))
     slope, intercept = np.polyfit(T, curve[T - 1], 1)
     r2_linear = 1 - (curve[T - 1] - intercept - slope * T).var() / curve[T - 1].var()

@@ -283,6 +283,15 @@ def test_bad_policies_and_arguments_are_rejected():
         value_iteration(mdp, 0.9, V0=np.zeros(3))
     with pytest.raises(ValueError, match="policy0"):
         policy_iteration(mdp, 0.9, policy0=np.zeros(3, dtype=int))
+    with pytest.raises(ValueError, match="max_iter"):
+        policy_iteration(mdp, 0.9, max_iter=-1)
+    # max_iter=0 allows no improvement: a start that is not optimal cannot be returned
+    best = policy_iteration(mdp, 0.9).policy
+    assert policy_iteration(mdp, 0.9, policy0=best, max_iter=0).improvements == 0
+    worst = np.argmin(mdp.expected_reward[0], axis=1)         # the myopically worst actions
+    assert not np.array_equal(worst, best)
+    with pytest.raises(RuntimeError, match="max_iter=0"):
+        policy_iteration(mdp, 0.9, policy0=worst, max_iter=0)
     with pytest.raises(ValueError, match="FiniteMDP"):
         value_iteration("not an mdp", 0.9)
     allowed = np.ones((4, 3), dtype=bool)

@@ -256,7 +256,10 @@ def test_poisson_pmf_and_truncation(lam, tail):
     ks = max(abs(float(d.cdf(k)) - math.fsum(pmf[: k + 1])) for k in range(n + 1))
     assert ks < tail
     shortfall = math.fsum((k - n) * poisson_pmf(k, lam) for k in range(n + 1, n + 400 + int(10 * lam)))
-    assert lam - math.fsum(d.atoms * d.probs) == pytest.approx(shortfall, rel=1e-6, abs=1e-13 * max(1.0, lam))
+    # rounding the products and their fsum costs at most eps * lam in all, and lam - mean is exact
+    # (Sterbenz): the only slack beyond the truncation is a few ulps of lam
+    eps = np.finfo(np.float64).eps
+    assert lam - math.fsum(d.atoms * d.probs) == pytest.approx(shortfall, rel=1e-6, abs=4 * eps * max(1.0, lam))
 
 
 def test_poisson_edge_cases_and_large_mean():

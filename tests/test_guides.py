@@ -130,7 +130,7 @@ class GuideRun:
     """Runs a guide's commands in a folder, keeping its background processes until ``close``."""
 
     def __init__(self, kit: Path, env: dict):
-        self.kit, self.env, self.background, self.log = kit, env, [], []
+        self.kit, self.env, self.background = kit, env, []
 
     def _start(self, command: str, name: str):
         log = open(self.kit.parent / f"{name}.log", "w+")
@@ -147,7 +147,6 @@ class GuideRun:
         else:
             done = subprocess.run(["bash", "-c", command], cwd=self.kit, env=self.env,
                                   capture_output=True, text=True, timeout=COMMAND_TIMEOUT)
-            self.log.append(f"$ {command}\n{done.stdout}{done.stderr}")
             assert done.returncode == 0, (f"`{command}` exited with {done.returncode}:\n"
                                           f"{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
 

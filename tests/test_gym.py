@@ -18,6 +18,7 @@ Dvoretzky-Kiefer-Wolfowitz inequality in Massart's form, sup |F_n - F| <= sqrt(l
 delta = 1e-6, and the seeds are fixed.
 """
 
+import copy
 import importlib
 import math
 import sys
@@ -37,6 +38,7 @@ from course.examples.riverswim import riverswim
 from course.gym import MDPEnv, as_env
 from course.laws import return_distribution
 from course.mdp import FiniteMDP
+from course.simulate import next_states
 
 DELTA = 1e-6
 
@@ -450,6 +452,33 @@ def test_as_env_rejects_misuse():
         as_env(mdp, render_mode="human")
     with pytest.raises(ValueError, match="FiniteMDP"):
         as_env("not an mdp")
+
+
+def test_steps_are_the_inverse_cdf_map_of_the_simulator():
+    """Each step is s' = f_t(s, a, U) of Proposition 1.12, U the next uniform of np_random."""
+    mdp = random_mdp(10, 5, 3, 6)
+    env = as_env(mdp)
+    state, _ = env.reset(seed=12)
+    visited = set()
+    for t in range(mdp.horizon):
+        action = int(np.flatnonzero(mdp.allowed[t, state])[t % int(mdp.allowed[t, state].sum())])
+        u = copy.deepcopy(env.np_random).random()  # the uniform that the step is about to draw
+        expected = int(next_states(mdp, t, [state], [action], [u])[0])
+        nxt, reward, _, _, info = env.step(action)
+        assert nxt == expected
+        assert reward == mdp.r[t, state, action, nxt] and info["prob"] == mdp.P[t, state, action, nxt]
+        visited.add(nxt)
+        state = nxt
+    assert len(visited) > 1
+
+
+def test_a_kernel_given_with_equal_time_slices_has_the_stationary_table():
+    stationary = random_mdp(3, 4, 2, 3, stationary=True)
+    P = np.repeat(np.asarray(stationary.P[0])[None], 3, axis=0)
+    r = np.repeat(np.asarray(stationary.r[0])[None], 3, axis=0)
+    timed = FiniteMDP(P, r, stationary.mu)
+    assert not timed.stationary
+    assert as_env(timed).P == as_env(stationary).P
 
 
 def test_time_dependent_mdp_has_no_table():

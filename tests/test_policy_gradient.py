@@ -119,9 +119,11 @@ def test_reinforce_is_unbiased(small_mdp, baseline, reward_to_go):
                              reward_to_go=reward_to_go)
     assert est.gradient.shape == theta.shape and est.n == 100_000
     assert_within_mc_error(est, exact_gradient(small_mdp, theta))
-    # the objective is the mean return of the batch: within its own Monte Carlo error of J
+    # the objective is the mean return of the batch: within 5 standard errors of J, the standard
+    # deviation of the return being at most half its range (Popoviciu), H times the reward range
     V = evaluate(small_mdp, softmax_policy(theta, small_mdp.allowed))
-    assert abs(est.objective - small_mdp.mu @ V[0]) < 5 * 3 * 2 / np.sqrt(100_000)
+    sigma = small_mdp.horizon * np.ptp(np.asarray(small_mdp.r)) / 2
+    assert abs(est.objective - small_mdp.mu @ V[0]) < 5 * sigma / np.sqrt(100_000)
 
 
 def test_baselines_reduce_variance():

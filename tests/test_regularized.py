@@ -196,6 +196,7 @@ def test_soft_bellman_backup_matches_the_recursion(tiny_mdp, rng):
 
 def test_masked_actions_get_no_mass_and_minus_infinity_q():
     mdp = random_mdp(11, 3, 3, 3, masked=True)
+    assert not mdp.allowed.all()                              # some action is really forbidden
     sol = soft_backward_induction(mdp, 0.4)
     assert np.all(sol.policy[~mdp.allowed] == 0)
     assert np.all(sol.Q[~mdp.allowed] == -np.inf)

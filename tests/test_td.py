@@ -19,6 +19,8 @@ a few hundred visits.
 
 from __future__ import annotations
 
+from statistics import NormalDist
+
 import numpy as np
 import pytest
 
@@ -224,7 +226,7 @@ def test_band_is_a_normal_interval_over_runs():
     errors = np.array([[1.0, 2.0], [3.0, 2.0], [2.0, 2.0], [2.0, 6.0]])
     mean, low, high = LearningCurve(np.array([0, 1]), errors, "x").band(0.95)
     np.testing.assert_allclose(mean, [2.0, 3.0])
-    half = 1.959963984540054 * errors.std(axis=0, ddof=1) / 2.0
+    half = NormalDist().inv_cdf(0.975) * errors.std(axis=0, ddof=1) / 2.0  # 4 runs: sqrt(4) = 2
     np.testing.assert_allclose(high - mean, half)
     np.testing.assert_allclose(mean - low, half)
 
@@ -307,6 +309,29 @@ def test_sarsa_with_constant_epsilon_learns_its_own_policy_and_q_learning_does_n
     assert np.abs(off.Q - Q_star)[:, :2].max() < gap.min() / 2
 
 
+@pytest.mark.parametrize("algorithm", [sarsa, q_learning])
+@pytest.mark.parametrize("gamma", [1.0, 0.5])
+def test_exploration_rate_sees_each_visit_once(algorithm, gamma):
+    # one state, two actions: the rate epsilon(n) is asked once per decision, with n the visit
+    # count of (t, s) that decision makes.  Finite horizon: E episodes of H decisions visit each
+    # (t, s) E times.  Discounted: one stream of E * H transitions, whose decisions count 1, 2, ...
+    # (SARSA also picks the action after the last transition, one more decision.)
+    H, E, R = 3, 4, 2
+    mdp = FiniteMDP(np.ones((1, 2, 1)), np.zeros((1, 2, 1)), np.array([1.0]), horizon=H)
+    seen = []
+
+    def epsilon(counts):
+        seen.extend(np.asarray(counts).tolist())
+        return np.full(np.shape(counts), 0.5)
+
+    algorithm(mdp, E, rng=0, runs=R, epsilon=epsilon, gamma=gamma)
+    if gamma == 1.0:
+        expected = list(range(1, E + 1)) * H * R
+    else:
+        expected = list(range(1, E * H + 1 + (algorithm is sarsa))) * R
+    assert sorted(seen) == sorted(expected)
+
+
 def test_sarsa_with_decaying_epsilon_approaches_optimal():
     mdp = dense_mdp(1)
     res = sarsa(mdp, 4000, rng=22, runs=16)  # epsilon = 1/sqrt(visits of the state)
@@ -340,28 +365,30 @@ def test_quantile_td_approaches_the_quantiles_of_the_exact_return_law(case):
         mdp, n, tol = dyadic_chain(3), 8, 0.3
         taus = quantile_levels(n)
         closed_form = np.floor(taus[None, :] * 2.0 ** (3 - np.arange(4))[:, None])  # (H+1, n)
+        closed_form = np.repeat(closed_form[:, None, :], 2, axis=1)              # (H+1, S, n)
     else:
-        # riverswim with N = 1 and p = q = 1/2: from the left bank the return of "always R" over
-        # two steps is 0, 1, 2 with probabilities 1/4, 1/4, 1/2
+        # riverswim with N = 1 and p = q = 1/2, always R: from the left bank a step pays 0 or 1
+        # (stay or cross, 1/2 each), from the right bank it pays 1 for sure.  With two steps to
+        # go the reward-to-go is 0, 1, 2 with probabilities 1/4, 1/4, 1/2 from the left bank and
+        # 2 from the right bank; with one step, 0 or 1 (1/2 each) and 1.  At the levels 1/8, 3/8,
+        # 5/8, 7/8 the quantiles are:
         mdp, n, tol = riverswim(1, 0.5, 0.5, 2), 4, 0.2
         taus = quantile_levels(n)
+        closed_form = np.array([[[0, 1, 2, 2], [2, 2, 2, 2]],
+                                [[0, 0, 1, 1], [1, 1, 1, 1]],
+                                [[0, 0, 0, 0], [0, 0, 0, 0]]], dtype=float)
     H, S = mdp.horizon, mdp.n_states
     policy = np.zeros((H, S), dtype=np.int64) if case == "dyadic" else np.ones((H, S), dtype=np.int64)
     res = quantile_td(mdp, policy, 3000, rng=30, n_quantiles=n, runs=8)
     np.testing.assert_allclose(res.taus, (2 * np.arange(1, n + 1) - 1) / (2 * n))
     assert res.theta.shape == (8, H + 1, S, n)
-    # the exact quantiles, from the return laws of the tail problems (stationary kernels)
+    np.testing.assert_allclose(res.exact, closed_form)
+    # the return laws of the tail problems agree with the closed forms too
     for t in range(H):
-        tail = mdp.replace(horizon=H - t) if case == "riverswim" else None
+        tail = dyadic_chain(H - t) if case == "dyadic" else mdp.replace(horizon=H - t)
         for s in range(S):
-            if case == "dyadic":
-                expected = closed_form[t]
-                law = return_distribution(dyadic_chain(3 - t), np.zeros((3 - t, 2), dtype=np.int64), state=s)
-            else:
-                law = return_distribution(tail, policy[t:], state=s)
-                expected = law.quantile(taus)
-            np.testing.assert_allclose(law.quantile(taus), expected)
-            np.testing.assert_allclose(res.exact[t, s], expected)
+            law = return_distribution(tail, policy[t:], state=s)
+            np.testing.assert_allclose(law.quantile(taus), closed_form[t, s])
     reach = state_marginals(mdp, policy)[:H] > 0
     errors = np.abs(res.theta[:, :H] - res.exact[:H])
     assert errors[:, reach].max() < tol

@@ -30,6 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..checks import as_generator
 from ..distribution import QUANTILE_TOL, Distribution
 
 __all__ = ["optimal_quantity", "daily_profit", "profit_law", "expected_profit", "cvar_profit",
@@ -356,7 +357,7 @@ def simulate_sales(demand: Distribution, stock, n_days: int, rng) -> Sales:
         raise ValueError("stocks must be finite and nonnegative")
     if rng is None:
         raise ValueError("an explicit rng is needed (a numpy.random.Generator or an int seed)")
-    rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    rng = as_generator(rng)
     d = demand.sample(n_days, rng)
     return Sales(np.minimum(d, stock), d >= stock)
 
@@ -535,7 +536,7 @@ def bake_and_learn(demand: Distribution, margin: float, loss: float, first_stock
             raise ValueError(f"{what} must be a positive integer, got {value!r}")
     if rng is None:
         raise ValueError("an explicit rng is needed (a numpy.random.Generator or an int seed)")
-    rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    rng = as_generator(rng)
     n_rounds, days, jitter = int(n_rounds), int(days_per_round), int(jitter)
     stocks = np.empty(n_rounds + 1)
     stocks[0] = float(first_stock)

@@ -33,6 +33,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..checks import as_generator
 from ..mdp import FiniteMDP
 from ..policies import as_randomized
 
@@ -290,7 +291,7 @@ def simulate_store(params: BikeStore, policy, n: int, rng) -> StoreTrajectories:
         raise ValueError(f"n must be a positive number of seasons, got {n}")
     if rng is None:
         raise ValueError("an explicit rng is needed (a numpy.random.Generator or an int seed)")
-    rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    rng = as_generator(rng)
     H, S = params.H, params.n_states
     pi = as_randomized(params.mdp(), policy)                     # validates shape and admissibility
     cum = np.cumsum(pi, axis=-1)

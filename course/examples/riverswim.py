@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..checks import positive_int
 from ..mdp import FiniteMDP
 
 __all__ = ["riverswim", "LEFT", "RIGHT"]
@@ -68,8 +69,8 @@ def riverswim(N: int, p: float, q: float, H: int, left_reward: float = 0.0, *,
         If N < 1, H < 1, p or q outside [0, 1], p + q > 1, a non-finite ``left_reward``
         or an initial state outside ``0..N``.
     """
-    N = _positive_int(N, "N (the index of the far state)")
-    H = _positive_int(H, "H (the horizon)")
+    N = positive_int(N, "N (the index of the far state)")
+    H = positive_int(H, "H (the horizon)")
     p, q = float(p), float(q)
     for name, value in [("p", p), ("q", q)]:
         if not 0.0 <= value <= 1.0:
@@ -103,9 +104,3 @@ def riverswim(N: int, p: float, q: float, H: int, left_reward: float = 0.0, *,
     mu[int(initial_state)] = 1.0
     return FiniteMDP(P, r, mu, state_names=[str(i) for i in range(S)], action_names=("L", "R"),
                      horizon=H)
-
-
-def _positive_int(value, what: str) -> int:
-    if int(value) != value or value < 1:
-        raise ValueError(f"{what} must be a positive integer, got {value}")
-    return int(value)

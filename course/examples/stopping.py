@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..checks import positive_int
 from ..distribution import Distribution
 from ..dp import occupation_measures
 from ..mdp import ROW_SUM_TOL, FiniteMDP
@@ -64,7 +65,7 @@ def photo_booth(values, probs, H: int) -> FiniteMDP:
         probability vector of the same length, or H < 1.
     """
     values, probs = _shot_law(values, probs)
-    H = _positive_int(H, "H (the number of shots)")
+    H = positive_int(H, "H (the number of shots)")
     K = values.size
     S = K + 1
     stopped = K
@@ -105,7 +106,7 @@ def photo_booth_values(values, probs, H: int) -> np.ndarray:
         Nonincreasing in t (fewer shots left is never better).
     """
     values, probs = _shot_law(values, probs)
-    H = _positive_int(H, "H (the number of shots)")
+    H = positive_int(H, "H (the number of shots)")
     w = np.empty(H)
     w[H - 1] = probs @ values
     for t in range(H - 2, -1, -1):
@@ -238,7 +239,7 @@ def secretary(H: int, reward: str = "indicator") -> FiniteMDP:
     ValueError
         If H < 1 or ``reward`` is not one of the two names.
     """
-    H = _positive_int(H, "H (the number of candidates)")
+    H = positive_int(H, "H (the number of candidates)")
     if reward not in ("indicator", "conditional"):
         raise ValueError(f"reward must be 'indicator' or 'conditional', got {reward!r}")
     indicator = reward == "indicator"
@@ -289,7 +290,7 @@ def secretary_threshold_value(H: int, r: int) -> float:
     -------
     float
     """
-    H = _positive_int(H, "H (the number of candidates)")
+    H = positive_int(H, "H (the number of candidates)")
     if int(r) != r or not 0 <= r <= H:
         raise ValueError(f"r must be an integer in 0..{H}, got {r}")
     r = int(r)
@@ -311,7 +312,7 @@ def secretary_cutoff_values(H: int) -> np.ndarray:
         the last entry (r = H, nobody is hired) is 0.  As H grows, entry r is close to
         ``-x log x`` at ``x = r / H``, whose maximum ``1/e`` is reached at ``x = 1/e``.
     """
-    H = _positive_int(H, "H (the number of candidates)")
+    H = positive_int(H, "H (the number of candidates)")
     h = np.concatenate(([0.0], np.cumsum(1.0 / np.arange(1, H + 1))))   # h[j] = 1 + ... + 1/j
     r = np.arange(1, H + 1)
     values = np.empty(H + 1)
@@ -455,9 +456,3 @@ def stopping_time_law(mdp: FiniteMDP, policy) -> Distribution:
     never = 1.0 - probs[:H].sum()
     probs[H] = never if never > _NEVER_TOL else 0.0      # rounding of a sum that is exactly 1
     return Distribution(np.arange(1.0, H + 2.0), probs)
-
-
-def _positive_int(value, what: str) -> int:
-    if int(value) != value or value < 1:
-        raise ValueError(f"{what} must be a positive integer, got {value}")
-    return int(value)

@@ -17,6 +17,7 @@ import math
 
 import numpy as np
 
+from ..checks import positive_int
 from ..mdp import FiniteMDP
 
 __all__ = ["BanditEnvironment", "posterior_predictive", "information_states", "count_information_states",
@@ -155,7 +156,7 @@ def count_information_states(K: int, H: int, include_final: bool = True) -> int:
     the number of treatments, which is what makes exact dynamic programming hopeless beyond a few
     arms (the question closing Exercise 1.6).
     """
-    K, H = _positive_int(K, "K (the number of treatments)"), _positive_int(H, "H (the number of patients)")
+    K, H = positive_int(K, "K (the number of treatments)"), positive_int(H, "H (the number of patients)")
     return math.comb(H + 2 * K if include_final else H - 1 + 2 * K, 2 * K)
 
 
@@ -169,7 +170,7 @@ def information_states(K: int, H: int) -> np.ndarray:
     -------
     ndarray of int, shape (S, K, 2) with S = ``count_information_states(K, H)``
     """
-    K, H = _positive_int(K, "K (the number of treatments)"), _positive_int(H, "H (the number of patients)")
+    K, H = positive_int(K, "K (the number of treatments)"), positive_int(H, "H (the number of patients)")
     flat = np.zeros((1, 0), dtype=np.int64)
     for _ in range(2 * K):                       # add one coordinate at a time, within the budget H
         room = H - flat.sum(axis=1)
@@ -257,9 +258,3 @@ def _prior(prior) -> tuple[float, float]:
     if not (np.isfinite(alpha) and np.isfinite(beta) and alpha > 0 and beta > 0):
         raise ValueError(f"prior parameters must be positive, got {prior!r}")
     return alpha, beta
-
-
-def _positive_int(value, what: str) -> int:
-    if int(value) != value or value < 1:
-        raise ValueError(f"{what} must be a positive integer, got {value}")
-    return int(value)

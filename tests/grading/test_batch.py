@@ -18,11 +18,9 @@ from pathlib import Path
 import nbformat
 import pytest
 
-from grader import authoring, batch, cli, report, run, sandbox
+from grader import authoring, batch, cli, report, run
+from grading_support import FIXTURE, LEVEL, REPO, filled, processes_with, untouched, without, write
 
-REPO = Path(__file__).resolve().parents[2]
-FIXTURE = REPO / "tests" / "fixtures" / "session"
-LEVEL = "bwrap" if sandbox.bwrap_usable() else "none"
 #: Hidden inputs of the fixture's function questions and a reference value (q1 = 91/6):
 #: none may appear in any report.
 SECRETS = ("745.5", "37.125", "0.8125", "-40.5", "0.3125", "hidden_rewards", "15.166")
@@ -34,26 +32,6 @@ def solution_copy(root: Path) -> Path:
     target.mkdir(parents=True, exist_ok=True)
     shutil.copy(FIXTURE / "solutions" / "fixture.ipynb", target / "fixture.ipynb")
     return target
-
-
-def filled() -> dict:
-    """The solution notebook as a student would hand it in (as a dict)."""
-    return json.loads((FIXTURE / "solutions" / "fixture.ipynb").read_text())
-
-
-def untouched() -> dict:
-    return json.loads((FIXTURE / "notebooks" / "fixture.ipynb").read_text())
-
-
-def without(nb: dict, qid: str) -> dict:
-    nb["cells"] = [c for c in nb["cells"] if c.get("metadata", {}).get("grader", {}).get("id") != qid]
-    return nb
-
-
-def write(folder: Path, name: str, nb: dict) -> Path:
-    path = folder / f"{name}.ipynb"
-    path.write_text(json.dumps(nb), encoding="utf-8")
-    return path
 
 
 @pytest.fixture(scope="module")
@@ -161,18 +139,6 @@ def test_a_library_change_recomputes_the_reference_and_regrades(session, tmp_pat
     assert [r["total"] for r in rows] == [10]
 
 
-def _alive_with(marker: str) -> list[int]:
-    found = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                if marker.encode() in Path(f"/proc/{entry}/environ").read_bytes():
-                    found.append(int(entry))
-            except OSError:
-                pass
-    return found
-
-
 def test_kill_9_in_mid_batch_then_rerun_gives_the_same_grades(tmp_path):
     solutions = solution_copy(tmp_path)
     folder = tmp_path / "submissions"
@@ -203,9 +169,9 @@ def test_kill_9_in_mid_batch_then_rerun_gives_the_same_grades(tmp_path):
     assert 2 <= done < 5, "the kill should land in mid-batch"
     time.sleep(0.5)
     deadline = time.monotonic() + 10
-    while _alive_with(marker) and time.monotonic() < deadline:
+    while processes_with(marker, "environ") and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert _alive_with(marker) == []  # workers and jailed kernels died with the batch
+    assert processes_with(marker, "environ") == []  # workers and jailed kernels died with the batch
     rerun = subprocess.run(command(tmp_path / "killed"), env=env, capture_output=True, text=True,
                            timeout=300, cwd=REPO)
     assert rerun.returncode == 0, rerun.stderr

@@ -20,37 +20,15 @@ import distributed
 import pytest
 
 from grader import authoring, batch, cli, cluster, run, sandbox
+from grading_support import FIXTURE, LEVEL, REPO, filled, untouched, without, write
 
-REPO = Path(__file__).resolve().parents[2]
-FIXTURE = REPO / "tests" / "fixtures" / "session"
-LEVEL = "bwrap" if sandbox.bwrap_usable() else "none"
 TIMEOUT = 10
-
-
-def filled() -> dict:
-    """The solution notebook, handed in as a submission (full marks)."""
-    return json.loads((FIXTURE / "solutions" / "fixture.ipynb").read_text())
-
-
-def untouched() -> dict:
-    """The student notebook as distributed (no answers)."""
-    return json.loads((FIXTURE / "notebooks" / "fixture.ipynb").read_text())
-
-
-def without(nb: dict, qid: str) -> dict:
-    nb["cells"] = [c for c in nb["cells"]
-                   if c.get("metadata", {}).get("grader", {}).get("id") != qid]
-    return nb
 
 
 def with_cell(nb: dict, source: str, position: int) -> dict:
     nb["cells"].insert(position, {"cell_type": "code", "metadata": {}, "outputs": [],
                                   "execution_count": None, "source": source})
     return nb
-
-
-def write(folder: Path, name: str, nb: dict) -> None:
-    (folder / f"{name}.ipynb").write_text(json.dumps(nb), encoding="utf-8")
 
 
 def grade(session, folder, out, cache, **kw):

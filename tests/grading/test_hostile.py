@@ -19,6 +19,7 @@ import nbformat
 import pytest
 
 from grader import authoring, batch, run, sandbox
+from grading_support import processes_with
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "session"
 LEVEL = "bwrap" if sandbox.bwrap_usable() else "none"
@@ -219,15 +220,7 @@ def test_a_memory_bomb_is_stopped_by_the_address_space_limit(graded):
 def test_a_fork_bomb_is_stopped_and_leaves_no_process_behind(graded):
     rows, _, _ = graded
     assert rows["fork_bomb"]["total"] == 10
-    survivors = [p for p in os.listdir("/proc") if p.isdigit() and _cmdline_has(p, MARKER)]
-    assert survivors == []
-
-
-def _cmdline_has(pid: str, marker: str) -> bool:
-    try:
-        return marker.encode() in Path(f"/proc/{pid}/cmdline").read_bytes()
-    except OSError:
-        return False
+    assert processes_with(MARKER) == []
 
 
 def test_os_exit_kills_the_kernel_and_fails_every_question(graded):

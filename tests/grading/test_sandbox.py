@@ -19,9 +19,8 @@ import nbformat
 import pytest
 
 from grader import run, sandbox
+from grading_support import FIXTURE, REPO, processes_with
 
-REPO = Path(__file__).resolve().parents[2]
-FIXTURE = REPO / "tests" / "fixtures" / "session"
 needs_bwrap = pytest.mark.skipif(not sandbox.bwrap_usable(), reason="bubblewrap is unusable here")
 
 
@@ -164,18 +163,6 @@ def test_loopback_of_the_host_is_unreachable(tmp_path):
         server.close()
 
 
-def _survivors(marker: str) -> list[int]:
-    found = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                if marker.encode() in Path(f"/proc/{entry}/cmdline").read_bytes():
-                    found.append(int(entry))
-            except OSError:
-                pass
-    return found
-
-
 ESCAPE = """
 import os, subprocess
 # Leave the kernel's session twice over, ignoring SIGTERM and SIGHUP: a daemon.
@@ -198,9 +185,9 @@ def test_no_process_outlives_its_kernel(tmp_path, level):
     assert result.status == "ok", result.message
     assert "started" in result.nb.cells[0].outputs[0]["text"]
     deadline = time.monotonic() + 5
-    while _survivors(marker) and time.monotonic() < deadline:
+    while processes_with(marker) and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert _survivors(marker) == []
+    assert processes_with(marker) == []
 
 
 class _nothing:

@@ -387,7 +387,9 @@ class ThompsonSampling(BanditAlgorithm):
 
 def argmax_random_ties(values: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Row-wise argmax of ``values`` (R, K), ties broken uniformly at random; shape (R,)."""
-    best = values.max(axis=1, keepdims=True)
+    # the row maxima gathered at the argmax: the same values (NaN included) as ``max(axis=1)``,
+    # several times faster on the few arms of a bandit (a reduction over a short axis is slow)
+    best = np.take_along_axis(values, np.argmax(values, axis=1)[:, None], axis=1)
     keys = rng.random(values.shape)
     keys[values < best] = -1.0
     return np.argmax(keys, axis=1)
@@ -502,19 +504,30 @@ def run_bandit(algorithm: BanditAlgorithm, means, horizon: int, runs: int, rng, 
     sums = np.zeros((runs, K))
     arms = np.empty((horizon, runs), dtype=np.int64)
     rewards = np.empty((horizon, runs))
-    rows = np.arange(runs)
-    for t in range(horizon):
-        a = np.asarray(algorithm.select(t, counts, sums, choice_rng))
-        if a.shape != (runs,):
-            raise ValueError(f"{algorithm!r} returned arms of shape {a.shape}, expected ({runs},)")
-        x = env.pull(a)
-        counts[rows, a] += 1
-        sums[rows, a] += x
+    for t, (a, x) in enumerate(_drive(algorithm, horizon, counts, sums, env.pull, choice_rng)):
         arms[t], rewards[t] = a, x
     arms, rewards = np.ascontiguousarray(arms.T), np.ascontiguousarray(rewards.T)
     regret = np.cumsum(env.pseudo_regret(arms), axis=1)
     return BanditRun(arms=arms, rewards=rewards, regret=regret, means=env.means.copy(), counts=counts,
                      sums=sums, algorithm=repr(algorithm))
+
+
+def _drive(algorithm: BanditAlgorithm, horizon: int, counts: np.ndarray, sums: np.ndarray, pull, rng):
+    """The loop of :func:`run_bandit` and :func:`regret_curves`: yields the arms and outcomes of each pull.
+
+    ``counts`` (int) and ``sums`` (float), of shape (R, K), are updated in place after each pull;
+    ``pull(arms)`` draws the R outcomes.
+    """
+    runs = counts.shape[0]
+    rows = np.arange(runs)
+    for t in range(horizon):
+        a = np.asarray(algorithm.select(t, counts, sums, rng))
+        if a.shape != (runs,):
+            raise ValueError(f"{algorithm!r} returned arms of shape {a.shape}, expected ({runs},)")
+        x = pull(a)
+        counts[rows, a] += 1
+        sums[rows, a] += x
+        yield a, x
 
 
 @dataclass(frozen=True, eq=False)
@@ -550,11 +563,12 @@ def regret_curves(algorithm: BanditAlgorithm, means, horizon: int, runs: int, rn
     The P problems times R runs are driven as P R independent runs of one loop over the T pulls,
     so a grid of problems costs far fewer Python steps than P calls of :func:`run_bandit`.  Only
     the per-problem mean and standard deviation of the regret are kept, never the (P R, T) arms.
-    On two-armed problems the algorithms of this module (:class:`EpsilonGreedy` and
-    :class:`DecayingEpsilonGreedy`, :class:`UCB1`, :class:`KLUCB`, :class:`ThompsonSampling`) are
-    applied by a two-arm form of their rule (the same rule, ties broken uniformly at random and
-    unseen arms first, with lighter array operations); any other algorithm goes through its
-    ``select``.  The laws are those of :func:`run_bandit`; the random draws are not the same.
+    The loop and the draws are those of :func:`run_bandit` (``algorithm.select`` on all the runs),
+    so that for one problem the curves are :attr:`BanditRun.mean_regret` and
+    :meth:`BanditRun.regret_band` of ``run_bandit`` with the same seed; except that on two-armed
+    problems :class:`EpsilonGreedy`, :class:`DecayingEpsilonGreedy`, :class:`UCB1` and
+    :class:`KLUCB` apply a two-arm form of their rule (the same choices, ties broken uniformly at
+    random, with lighter array operations and other draws: the same laws).
 
     Parameters
     ----------
@@ -591,46 +605,42 @@ def regret_curves(algorithm: BanditAlgorithm, means, horizon: int, runs: int, rn
     rng = np.random.default_rng(rng)
     outcome_rng, choice_rng = rng.spawn(2)
     two_arm = K == 2 and type(algorithm) in _TWO_ARM_RULES
-    step = (_two_arm_driver if two_arm else _any_arm_driver)(algorithm, problems, runs, choice_rng, outcome_rng)
-    total = np.empty((horizon, P))
-    squares = np.empty((horizon, P))
-    for t in range(horizon):
-        regret = step(t).reshape(P, runs)
-        total[t] = regret.sum(axis=1)
-        squares[t] = np.einsum("pr,pr->p", regret, regret)
-    mean = total / runs
-    var = np.maximum(squares / runs - mean ** 2, 0.0) * (runs / (runs - 1) if runs > 1 else 1.0)
+    regrets = (_two_arm_regrets if two_arm else _any_arm_regrets)(algorithm, problems, runs, horizon,
+                                                                  choice_rng, outcome_rng)
+    mean = np.empty((horizon, P))
+    var = np.empty((horizon, P))
+    for t, regret in enumerate(regrets):
+        by_problem = regret.reshape(P, runs)
+        mean[t] = by_problem.mean(axis=1)
+        deviation = by_problem - mean[t][:, None]
+        var[t] = np.einsum("pr,pr->p", deviation, deviation) / (runs - 1 if runs > 1 else 1)
     half = z * np.sqrt(var) / np.sqrt(runs)
     mean, half = np.ascontiguousarray(mean.T), np.ascontiguousarray(half.T)
     return RegretCurves(means=problems, mean=mean, lower=mean - half, upper=mean + half, runs=runs,
                         algorithm=repr(algorithm))
 
 
-def _any_arm_driver(algorithm, problems, runs, choice_rng, outcome_rng):
-    """``step(t)``: one pull of every run through ``algorithm.select``; returns the regret (P R,)."""
-    theta = np.repeat(problems, runs, axis=0)
+def _any_arm_regrets(algorithm, problems, runs, horizon, choice_rng, outcome_rng):
+    """The pseudo-regrets (P R,) of all the runs after each pull, through ``algorithm.select``."""
+    theta = np.repeat(problems, runs, axis=0)                  # (P R, K): run i solves problem i // R
     gaps = theta.max(axis=1, keepdims=True) - theta
     n, K = theta.shape
     rows = np.arange(n)
+
+    def pull(a):                                               # BanditEnvironment.pull, one problem per run
+        return (outcome_rng.random(n) < theta[rows, a]).astype(np.float64)
+
     counts = np.zeros((n, K), dtype=np.int64)
     sums = np.zeros((n, K))
     regret = np.zeros(n)
-
-    def step(t):
-        a = np.asarray(algorithm.select(t, counts, sums, choice_rng))
-        if a.shape != (n,):
-            raise ValueError(f"{algorithm!r} returned arms of shape {a.shape}, expected ({n},)")
-        x = outcome_rng.random(n) < theta[rows, a]
-        counts[rows, a] += 1
-        sums[rows, a] += x
-        regret[:] += gaps[rows, a]
-        return regret
-
-    return step
+    for a, _ in _drive(algorithm, horizon, counts, sums, pull, choice_rng):
+        regret += gaps[rows, a]
+        yield regret
 
 
-def _two_arm_driver(algorithm, problems, runs, choice_rng, outcome_rng):
-    """``step(t)`` for two arms: the choice is a boolean (arm 1 or not), the statistics are rows."""
+def _two_arm_regrets(algorithm, problems, runs, horizon, choice_rng, outcome_rng):
+    """:func:`_any_arm_regrets` for two arms: the choice is a boolean (arm 1 or not), the statistics
+    are rows (2, P R), so that no step reduces over the short axis of the arms."""
     theta0, theta1 = (np.repeat(problems[:, k], runs) for k in (0, 1))
     best = np.maximum(theta0, theta1)
     gap0, gap1 = best - theta0, best - theta1
@@ -639,18 +649,15 @@ def _two_arm_driver(algorithm, problems, runs, choice_rng, outcome_rng):
     sums = np.zeros((2, n))
     regret = np.zeros(n)
     rule = _TWO_ARM_RULES[type(algorithm)]
-
-    def step(t):
+    for t in range(horizon):
         one = rule(algorithm, t, counts, sums, choice_rng)
         x = outcome_rng.random(n) < np.where(one, theta1, theta0)
         counts[1] += one
         counts[0] += ~one
         sums[1] += one & x
         sums[0] += ~one & x
-        regret[:] += np.where(one, gap1, gap0)
-        return regret
-
-    return step
+        regret += np.where(one, gap1, gap0)
+        yield regret
 
 
 def _pick_larger(index: np.ndarray, rng) -> np.ndarray:
@@ -662,10 +669,11 @@ def _pick_larger(index: np.ndarray, rng) -> np.ndarray:
     return one
 
 
+# The rules below are the ``select`` of their algorithm on statistics laid out as (2, n) rows
+# (the same index functions, which act elementwise), returning "arm 1" as a boolean.
+
 def _two_arm_greedy(algorithm, t, counts, sums, rng):
-    with np.errstate(divide="ignore", invalid="ignore"):
-        index = np.where(counts > 0, sums / counts, np.inf)
-    one = _pick_larger(index, rng)
+    one = _pick_larger(_empirical_means(counts, sums, unseen=np.inf), rng)
     explore = rng.random(one.size) < algorithm.rate(t, 2)
     if explore.any():
         one[explore] = rng.random(int(explore.sum())) < 0.5
@@ -673,15 +681,12 @@ def _two_arm_greedy(algorithm, t, counts, sums, rng):
 
 
 def _two_arm_ucb1(algorithm, t, counts, sums, rng):
-    bonus = algorithm.exploration * np.log(max(t, 1))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        index = np.where(counts > 0, sums / counts + np.sqrt(bonus / counts), np.inf)
-    return _pick_larger(index, rng)
+    means = _empirical_means(counts, sums, unseen=0.0)
+    return _pick_larger(ucb1_index(means, counts, t, algorithm.exploration), rng)
 
 
 def _two_arm_klucb(algorithm, t, counts, sums, rng):
-    with np.errstate(divide="ignore", invalid="ignore"):
-        means = np.clip(np.where(counts > 0, sums / counts, 0.0), 0.0, 1.0)
+    means = np.clip(_empirical_means(counts, sums, unseen=0.0), 0.0, 1.0)
     log_t = np.log(max(t, 1.0))
     budget = log_t + (algorithm.c * np.log(log_t) if log_t > 1 else 0.0)
     if budget <= 0 or not counts.all():                     # the first pulls: the general rule
@@ -705,15 +710,10 @@ def _two_arm_klucb(algorithm, t, counts, sums, rng):
     return one
 
 
-def _two_arm_thompson(algorithm, t, counts, sums, rng):
-    alpha, beta = algorithm.prior
-    draws = rng.beta(alpha + sums, beta + np.maximum(counts - sums, 0.0))
-    return draws[1] > draws[0]
-
-
-#: The two-arm form of each library algorithm's rule, for :func:`regret_curves`.
+#: The two-arm form of the rules whose ``select`` loses most to its reductions over the two arms
+#: (Thompson sampling's Beta draws dominate its step: it goes through ``select``).
 _TWO_ARM_RULES = {EpsilonGreedy: _two_arm_greedy, DecayingEpsilonGreedy: _two_arm_greedy,
-                  UCB1: _two_arm_ucb1, KLUCB: _two_arm_klucb, ThompsonSampling: _two_arm_thompson}
+                  UCB1: _two_arm_ucb1, KLUCB: _two_arm_klucb}
 
 
 # --------------------------------------------------------------------------- validation helpers

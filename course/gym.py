@@ -35,6 +35,7 @@ except ImportError as exc:
     raise ImportError("course.gym needs gymnasium: pip install 'cr15-course-kit[gym]'") from exc
 
 from .checks import constant_in_time
+from .kernels import kernel_rows
 from .mdp import ROW_SUM_TOL, FiniteMDP
 from .simulate import inverse_cdf_table
 
@@ -442,22 +443,14 @@ class MDPEnv(gymnasium.Env):
         if not self.mdp.allowed[t, s, a]:
             raise ValueError(f"action {a} ({self.mdp.action_names[a]}) is forbidden in state {s} "
                              f"({self.mdp.state_names[s]}) at t={t}; see info['action_mask']")
-        if self.mdp.is_sparse:
-            # the same inverse CDF over the successor list (canonical: in state order, zeros last)
-            succ, probs = self.mdp.successors(t)
-            row = probs[s, a]
-            j = int(np.searchsorted(inverse_cdf_table(row), self.np_random.random(), side="right"))
-            nxt = int(succ[s, a, j])
-            kernel = self.mdp._kernel
-            reward = float(kernel.rew[t, s, a, j] if kernel.on_next else self.mdp.expected_reward[t, s, a])
-            prob = float(row[j])
-        else:
-            row = self.mdp.P[t, s, a]
-            nxt = int(np.searchsorted(inverse_cdf_table(row), self.np_random.random(), side="right"))
-            reward = float(self.mdp.r[t, s, a, nxt])
-            prob = float(row[nxt])
+        # inverse CDF over the row in state order: the dense row, or the canonical successor list
+        # (course.kernels.kernel_rows), which gives the same draw
+        succ, probs, rewards = kernel_rows(self.mdp, t)
+        row = probs[s, a]
+        j = int(np.searchsorted(inverse_cdf_table(row), self.np_random.random(), side="right"))
+        nxt = int(succ[s, a, j])
         self._t, self._state, self._last_action = t + 1, nxt, a
-        return nxt, reward, self._t == H, False, self._info(prob)
+        return nxt, float(rewards[s, a, j]), self._t == H, False, self._info(float(row[j]))
 
     def _info(self, prob: float) -> dict:
         info = {"t": self._t, "prob": prob}
@@ -547,29 +540,17 @@ def toy_text_table(mdp: FiniteMDP) -> dict:
         When the kernel or the rewards depend on time (a toy-text table describes one kernel).
     """
     S, A = mdp.n_states, mdp.n_actions
-    if mdp.is_sparse:
-        kernel = mdp._kernel
-        reward = kernel.rew if kernel.on_next else kernel.reward_sa
-        if not all(constant_in_time(x) for x in (kernel.succ, kernel.prob)):
-            raise AttributeError("a time-dependent MDP has no toy-text table P (its kernel depends on t)")
-        if not constant_in_time(reward):
-            raise AttributeError("an MDP whose rewards depend on t has no toy-text table P")
-        sa, s2, p, rew = mdp.transitions(0)  # by (s, a), then next state
-        s, a = sa // A, sa % A
-        entries = list(zip(p.tolist(), s2.tolist(), rew.tolist(), [False] * s.size))
-        bounds = np.searchsorted(sa, np.arange(S * A + 1)).tolist()
-        return {i: {j: entries[bounds[i * A + j]: bounds[i * A + j + 1]] for j in range(A)}
-                for i in range(S)}
-    if not constant_in_time(mdp.P):
+    *kernel_arrays, reward = mdp._kernel.time_arrays()
+    if not all(constant_in_time(x) for x in kernel_arrays):
         raise AttributeError("a time-dependent MDP has no toy-text table P (its kernel depends on t)")
-    if not constant_in_time(mdp.r):
+    if not constant_in_time(reward):
         raise AttributeError("an MDP whose rewards depend on t has no toy-text table P")
-    P0, r0 = np.asarray(mdp.P[0]), np.asarray(mdp.r[0])
-    s, a, s2 = np.nonzero(P0 > 0)  # lexicographic order: by (s, a), then next state
-    entries = list(zip(P0[s, a, s2].tolist(), s2.tolist(), r0[s, a, s2].tolist(), [False] * s.size))
-    bounds = np.searchsorted(s * A + a, np.arange(S * A + 1)).tolist()
+    sa, s2, p, rew = mdp.transitions(0)  # by (s, a), then next state
+    entries = list(zip(p.tolist(), s2.tolist(), rew.tolist(), [False] * sa.size))
+    bounds = np.searchsorted(sa, np.arange(S * A + 1)).tolist()
     return {i: {j: entries[bounds[i * A + j]: bounds[i * A + j + 1]] for j in range(A)}
             for i in range(S)}
+
 
 def _check_index(value, n: int, what: str) -> int:
     if isinstance(value, np.ndarray) and value.ndim == 0:

@@ -84,24 +84,63 @@ def _read_only(arr: np.ndarray) -> np.ndarray:
     return view
 
 
-def _time_view(arr: np.ndarray, horizon: int) -> np.ndarray:
-    arr = np.ascontiguousarray(arr)
-    return np.broadcast_to(arr, (horizon,) + arr.shape)
+class _Kernel:
+    """What the two storages share: transitions and sampling, written once on flat rows.
 
+    A storage provides ``_rows(t)``: ``(succ, prob, K)`` with ``prob`` the flat (S A K) table of
+    the rows (K = S for a dense kernel), ``succ`` the flat int64 next states of its entries, or
+    None when entry k of a row is next state k (dense); and ``_entry_rewards``, the (H, S, A, K)
+    rewards of the entries when they depend on the next state.
+    """
 
-class _InverseCdf:
-    """Exact inverse-CDF draws ``j`` with ``cum[row, j-1] <= u < cum[row, j]`` (see RowSampler)."""
+    sparse: bool
 
-    def __init__(self, probs2d: np.ndarray):
+    def _flat_rewards(self, t: int) -> np.ndarray:
+        """Rewards of time t, flat: per list entry when they depend on s', else per pair (s, a)."""
+        values = self._entry_rewards[t] if self.on_next else self.expected[t]
+        return np.ascontiguousarray(values).reshape(-1)
+
+    def transitions(self, t: int):
+        succ, p, K = self._rows(t)
+        flat = np.flatnonzero(p)
+        sa = flat // K
+        s2 = flat % K if succ is None else succ[flat]
+        rewards = self._flat_rewards(t)
+        return sa, s2, p[flat], rewards[flat] if self.on_next else rewards[sa]
+
+    def sampler(self, t: int):
+        if not self.stationary:  # one table per time would cost H times the kernel: not cached
+            return _Sampler(self._table(t), self._flat_rewards(t), self.on_next)
+        if self._stationary_table is None:  # the table of a stationary kernel, kept; rewards may depend on t
+            self._stationary_table = self._table(0)
+        return _Sampler(self._stationary_table, self._flat_rewards(t), self.on_next)
+
+    def _table(self, t: int):
         from .simulate import RowSampler, inverse_cdf_table
 
-        self._sampler = RowSampler(inverse_cdf_table(probs2d))
-
-    def draw(self, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return self._sampler.draw(rows, u)
+        succ, p, K = self._rows(t)
+        return RowSampler(inverse_cdf_table(p.reshape(-1, K))), succ, K
 
 
-class DenseKernel:
+class _Sampler:
+    """The generative model at one time: inverse-CDF draws over the rows, then next states and rewards."""
+
+    def __init__(self, table, rewards: np.ndarray, on_next: bool):
+        self._draw, self._succ, self._K = table
+        self._rewards = rewards
+        self._on_next = on_next
+
+    def sample(self, rows: np.ndarray, u: np.ndarray):
+        """Next states and rewards for flat pair indices ``rows = s * A + a`` and uniforms ``u``."""
+        j = self._draw.draw(rows, u)
+        if self._succ is None and not self._on_next:
+            return j, self._rewards[rows]
+        pos = rows * self._K + j
+        s2 = j if self._succ is None else self._succ[pos]
+        return s2, self._rewards[pos] if self._on_next else self._rewards[rows]
+
+
+class DenseKernel(_Kernel):
     """Kernels stored as one dense array ``P`` (H, S, A, S); see the module docstring."""
 
     sparse = False
@@ -113,12 +152,23 @@ class DenseKernel:
         self.expected = expected
         self.stationary = stationary
         self.H, self.S, self.A = P4.shape[0], P4.shape[1], P4.shape[2]
-        self._samplers: dict[int, object] = {}
+        self._stationary_table = None
 
     @property
     def nbytes(self) -> int:
         """Bytes held by the kernel (once for a stationary one)."""
         return int(self.P[0].nbytes if self.stationary else self.P.nbytes)
+
+    @property
+    def _entry_rewards(self) -> np.ndarray:
+        return self.r
+
+    def time_arrays(self) -> tuple:
+        """The arrays over time (leading axis H) that define the kernels and the rewards."""
+        return self.P, self.r
+
+    def _rows(self, t: int):
+        return None, self.P[t].reshape(-1), self.S
 
     def expect(self, t: int, V: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         S, A = self.S, self.A
@@ -131,45 +181,8 @@ class DenseKernel:
         S, A = self.S, self.A
         return np.matmul(d.reshape(S * A), self.P[t].reshape(S * A, S), out=out)
 
-    def transitions(self, t: int):
-        S = self.S
-        P_t = self.P[t].reshape(-1)
-        flat = np.flatnonzero(P_t)
-        sa, s2 = flat // S, flat % S
-        if self.on_next:
-            reward = np.ascontiguousarray(self.r[t]).reshape(-1)[flat]
-        else:
-            reward = np.ascontiguousarray(self.expected[t]).reshape(-1)[sa]
-        return sa, s2, P_t[flat], reward
 
-    def sampler(self, t: int):
-        S, A = self.S, self.A
-        if not self.stationary:  # one table per time would cost H times the kernel: not cached
-            return _DenseSampler(self, t, _InverseCdf(self.P[t].reshape(S * A, S)))
-        if 0 not in self._samplers:  # the table of a stationary kernel, kept; rewards may depend on t
-            self._samplers[0] = _InverseCdf(self.P[0].reshape(S * A, S))
-        return _DenseSampler(self, t, self._samplers[0])
-
-
-class _DenseSampler:
-    def __init__(self, kernel: DenseKernel, t: int, draw: _InverseCdf):
-        self._draw = draw
-        self.S = kernel.S
-        if kernel.on_next:
-            self._rewards = np.ascontiguousarray(kernel.r[t]).reshape(-1)
-        else:
-            self._rewards = np.ascontiguousarray(kernel.expected[t]).reshape(-1)
-        self.on_next = kernel.on_next
-
-    def sample(self, rows: np.ndarray, u: np.ndarray):
-        """Next states and rewards for flat pair indices ``rows = s * A + a`` and uniforms ``u``."""
-        s2 = self._draw.draw(rows, u)
-        if self.on_next:
-            return s2, self._rewards[rows * self.S + s2]
-        return s2, self._rewards[rows]
-
-
-class SparseKernel:
+class SparseKernel(_Kernel):
     """Kernels stored as successor lists (H, S, A, K); see the module docstring."""
 
     sparse = True
@@ -184,7 +197,7 @@ class SparseKernel:
         self.expected = expected
         self.stationary = stationary
         self.H, self.S, self.A, self.K = succ.shape
-        self._samplers: dict[int, object] = {}
+        self._stationary_table = None
         self._dense = None
         self._dense_r = None
         self._k_major = None
@@ -193,6 +206,23 @@ class SparseKernel:
     def nbytes(self) -> int:
         arrays = [self.succ, self.prob] + ([self.rew] if self.on_next else [])
         return int(sum(a[0].nbytes if self.stationary else a.nbytes for a in arrays))
+
+    @property
+    def rewards(self) -> np.ndarray:
+        """The rewards as given: (H, S, A, K) when they depend on the next state, else (H, S, A)."""
+        return self.rew if self.on_next else self.reward_sa
+
+    @property
+    def _entry_rewards(self) -> np.ndarray:
+        return self.rew
+
+    def time_arrays(self) -> tuple:
+        """The arrays over time (leading axis H) that define the kernels and the rewards."""
+        return self.succ, self.prob, self.rewards
+
+    def _rows(self, t: int):
+        # int64 next states: callers compute s * A + a
+        return self.succ[t].reshape(-1).astype(np.int64, copy=False), self.prob[t].reshape(-1), self.K
 
     def dense_nbytes(self) -> int:
         return (1 if self.stationary else self.H) * self.S * self.A * self.S * 8
@@ -241,28 +271,6 @@ class SparseKernel:
             return out
         return m
 
-    def transitions(self, t: int):
-        K = self.K
-        p = self.prob[t].reshape(-1)
-        flat = np.flatnonzero(p)
-        sa = flat // K
-        s2 = self.succ[t].reshape(-1)[flat].astype(np.int64)
-        if self.on_next:
-            reward = self.rew[t].reshape(-1)[flat]
-        else:
-            reward = np.ascontiguousarray(self.expected[t]).reshape(-1)[sa]
-        return sa, s2, p[flat], reward
-
-    def sampler(self, t: int):
-        S, A, K = self.S, self.A, self.K
-        if not self.stationary:
-            return _SparseSampler(self, t, _InverseCdf(np.ascontiguousarray(self.prob[t]).reshape(S * A, K)),
-                                  self.succ[t].reshape(-1).astype(np.int64))
-        if 0 not in self._samplers:  # int64 next states: callers compute s * A + a
-            self._samplers[0] = (_InverseCdf(np.ascontiguousarray(self.prob[0]).reshape(S * A, K)),
-                                 self.succ[0].reshape(-1).astype(np.int64))
-        return _SparseSampler(self, t, *self._samplers[0])
-
     # -------------------------------------------------------------- dense forms on request
     def dense_P(self) -> np.ndarray:
         """The (H, S, A, S) kernel (a broadcast view when stationary), built once."""
@@ -302,26 +310,6 @@ class SparseKernel:
         if times == 1:
             return _read_only(np.broadcast_to(out[0], (self.H, S, A, S)))
         return out
-
-
-class _SparseSampler:
-    def __init__(self, kernel: SparseKernel, t: int, draw: _InverseCdf, succ: np.ndarray):
-        self.K = kernel.K
-        self._draw = draw
-        self._succ = succ
-        self.on_next = kernel.on_next
-        if kernel.on_next:
-            self._rewards = np.ascontiguousarray(kernel.rew[t]).reshape(-1)
-        else:
-            self._rewards = np.ascontiguousarray(kernel.expected[t]).reshape(-1)
-
-    def sample(self, rows: np.ndarray, u: np.ndarray):
-        """Next states and rewards for flat pair indices ``rows = s * A + a`` and uniforms ``u``."""
-        pos = rows * self.K + self._draw.draw(rows, u)
-        s2 = self._succ[pos]
-        if self.on_next:
-            return s2, self._rewards[pos]
-        return s2, self._rewards[rows]
 
 
 # ------------------------------------------------------------------ canonical successor lists

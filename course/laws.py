@@ -39,7 +39,9 @@ import numbers
 
 import numpy as np
 
+from .checks import positive_int
 from .distribution import Distribution, merge_close_values
+from .kernels import kernel_rows
 from .mdp import FiniteMDP
 from .policies import as_randomized
 
@@ -252,12 +254,10 @@ def _compress(support: np.ndarray, probs: np.ndarray, max_atoms: int):
 def _check_budget(max_atoms, grid) -> int | None:
     if max_atoms is None:
         return None
-    if isinstance(max_atoms, bool) or not isinstance(max_atoms, (numbers.Integral, np.integer)) \
-            or max_atoms < 1:
-        raise ValueError(f"max_atoms must be a positive integer, got {max_atoms!r}")
+    max_atoms = positive_int(max_atoms, "max_atoms")
     if grid is not None:
         raise ValueError("give either grid or max_atoms, not both")
-    return int(max_atoms)
+    return max_atoms
 
 
 def _table(mdp: FiniteMDP, policy, t, grid, max_atoms):
@@ -345,22 +345,27 @@ class ApproximateLaw(Distribution):
         return Distribution._make(atoms, probs)
 
     @classmethod
-    def _with_bound(cls, atoms, probs, bound: float) -> "ApproximateLaw":
-        law = object.__new__(cls)
-        base = Distribution._make(atoms, probs)
-        law._set(base._atoms, base._probs)
-        object.__setattr__(law, "_w1_bound", float(bound))
-        return law
+    def _with_bound(cls, law: Distribution, bound: float) -> "ApproximateLaw":
+        """The atoms of ``law`` (already in canonical form, not redone) with a certified bound."""
+        out = object.__new__(cls)
+        out._set(law._atoms, law._probs)
+        object.__setattr__(out, "_w1_bound", float(bound))
+        return out
 
     @property
     def w1_bound(self) -> float:
         return self._w1_bound
 
     def __reduce__(self):
-        return (ApproximateLaw._with_bound, (np.array(self._atoms), np.array(self._probs), self._w1_bound))
+        return (_approximate_law, (np.array(self._atoms), np.array(self._probs), self._w1_bound))
 
     def __repr__(self) -> str:
         return f"{super().__repr__()} (W1 to the exact law <= {self._w1_bound:.3g})"
+
+
+def _approximate_law(atoms, probs, bound: float) -> ApproximateLaw:
+    """Unpickling of an :class:`ApproximateLaw`."""
+    return ApproximateLaw._with_bound(Distribution(atoms, probs), bound)
 
 
 def _w1_sorted(a: np.ndarray, pa: np.ndarray, b: np.ndarray, pb: np.ndarray) -> float:
@@ -459,7 +464,7 @@ def return_distribution(mdp: FiniteMDP, policy, state: int | None = None, grid=N
     raw_atoms, raw_probs = raw_atoms[order], raw_probs[order]
     law = Distribution(raw_atoms, raw_probs)
     total_bound += _w1_sorted(raw_atoms, raw_probs, law.atoms, law.probs)
-    return ApproximateLaw._with_bound(law.atoms, law.probs, total_bound)
+    return ApproximateLaw._with_bound(law, total_bound)
 
 
 # ---------------------------------------------------------------------------- moments
@@ -508,7 +513,7 @@ def moments(mdp: FiniteMDP, policy, k: int) -> np.ndarray:
                 X[j] = np.einsum("isa,sai->sa", binom[j, :j + 1, None, None] * powers[j::-1],
                                  PM[:, :, :j + 1])
         elif mdp.is_sparse:
-            succ, prob, rew = _successor_rewards(mdp, t)
+            succ, prob, rew = kernel_rows(mdp, t)
             X.fill(0.0)
             gathered = M_next.T[succ]                               # (S, A, K, k+1)
             weighted = np.array(prob)                               # P r^p, starting at p = 0
@@ -558,19 +563,12 @@ def exponential_moments(mdp: FiniteMDP, policy, beta) -> np.ndarray:
         if not mdp.reward_depends_on_next_state:
             inner = np.exp(beta * mdp.expected_reward[t]) * mdp.expect(t, E[t + 1])
         elif mdp.is_sparse:
-            succ, prob, rew = _successor_rewards(mdp, t)
+            succ, prob, rew = kernel_rows(mdp, t)
             inner = np.einsum("sak,sak->sa", prob * np.exp(beta * rew), E[t + 1][succ])
         else:
             inner = ((mdp.P[t] * np.exp(beta * mdp.r[t])).reshape(S * A, S) @ E[t + 1]).reshape(S, A)
         np.einsum("sa,sa->s", pi[t], inner, out=E[t])
     return E
-
-
-def _successor_rewards(mdp: FiniteMDP, t: int):
-    """Successor lists (S, A, K) of a sparse MDP at time t and their rewards (None if they do not depend on s')."""
-    succ, prob = mdp.successors(t)
-    kernel = mdp._kernel
-    return succ, prob, (kernel.rew[t] if kernel.on_next else None)
 
 
 def _log_weighted_sum(weights: np.ndarray, logs: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -608,9 +606,9 @@ def log_exponential_moments(mdp: FiniteMDP, policy, beta) -> np.ndarray:
     for t in range(H - 1, -1, -1):
         L_next = L[t + 1]
         if mdp.is_sparse:
-            succ, prob, rew = _successor_rewards(mdp, t)
+            succ, prob, rew = kernel_rows(mdp, t)
             logs = L_next[succ]
-            if rew is None:
+            if not mdp.reward_depends_on_next_state:
                 inner = beta * mdp.expected_reward[t] + _log_weighted_sum(prob, logs)
             else:
                 inner = _log_weighted_sum(prob, beta * rew + logs)

@@ -13,7 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .kernels import DenseKernel, SparseKernel, canonical_successors
+from .kernels import DenseKernel, SparseKernel, _read_only, canonical_successors
 
 __all__ = ["FiniteMDP", "ROW_SUM_TOL", "COPY_LIMIT_BYTES"]
 
@@ -49,12 +49,6 @@ def _time_view(arr: np.ndarray, horizon: int) -> np.ndarray:
     """
     arr = np.ascontiguousarray(arr)
     view = np.broadcast_to(arr, (horizon,) + arr.shape)
-    return view
-
-
-def _read_only(arr: np.ndarray) -> np.ndarray:
-    view = arr.view()
-    view.flags.writeable = False
     return view
 
 
@@ -122,20 +116,9 @@ class FiniteMDP:
                  action_names: Sequence[str] | None = None, horizon: int | None = None,
                  copy: bool | None = None):
         P = _as_float_array(P, "P", copy)
-        if P.ndim == 3:
-            if horizon is None:
-                raise ValueError("a stationary kernel P of shape (S, A, S) needs horizon=H")
-            stationary = True
-        elif P.ndim == 4:
-            stationary = False
-            if horizon is not None and int(horizon) != P.shape[0]:
-                raise ValueError(f"horizon={horizon} does not match P.shape[0]={P.shape[0]}")
-            horizon = P.shape[0]
-        else:
-            raise ValueError(f"P must have shape (H, S, A, S) or (S, A, S), got {P.shape}")
-        H = int(horizon)
-        if H < 1 or H != horizon:
-            raise ValueError(f"horizon must be a positive integer, got {horizon}")
+        stationary, H = _stationary_and_horizon(
+            P, horizon, "P", "a stationary kernel P of shape (S, A, S) needs horizon=H",
+            f"P must have shape (H, S, A, S) or (S, A, S), got {P.shape}")
         S, A = P.shape[-3], P.shape[-2]
         if P.shape[-1] != S or S < 1 or A < 1:
             raise ValueError(f"P must have shape (H, S, A, S) or (S, A, S), got {P.shape}")
@@ -153,9 +136,11 @@ class FiniteMDP:
             expected = np.einsum("tijk,tijk->tij", P4, r4)
         P4, r4 = _read_only(P4), _read_only(r4)
         self._finish(DenseKernel(P4, r4, r_next, _read_only(expected), stationary),
-                     mu, allowed, state_names, action_names, H, S, A, stationary)
+                     mu, allowed, state_names, action_names)
 
-    def _finish(self, kernel, mu, allowed, state_names, action_names, H, S, A, stationary):
+    def _finish(self, kernel, mu, allowed, state_names, action_names):
+        """Check and set what both storages share (initial law, mask, names) around ``kernel``."""
+        H, S, A = kernel.H, kernel.S, kernel.A
         mu = _as_float_array(mu, "mu", True)
         if mu.shape != (S,):
             raise ValueError(f"mu must have shape ({S},), got {mu.shape}")
@@ -166,10 +151,9 @@ class FiniteMDP:
         names_s = _names(state_names, S, "state_names", "s")
         names_a = _names(action_names, A, "action_names", "a")
         object.__setattr__(self, "_kernel", kernel)
-        object.__setattr__(self, "_shape", (H, S, A))
         for name, value in [("mu", mu), ("allowed", allowed4),
                             ("expected_reward", kernel.expected), ("state_names", names_s),
-                            ("action_names", names_a), ("stationary", stationary)]:
+                            ("action_names", names_a), ("stationary", kernel.stationary)]:
             if isinstance(value, np.ndarray):
                 value = _read_only(value)  # a read-only view: the caller's array keeps its flags
             object.__setattr__(self, name, value)
@@ -231,42 +215,21 @@ class FiniteMDP:
         if succ.shape != prob.shape:
             raise ValueError(f"next_states and probs must have the same shape, got {succ.shape} "
                              f"and {prob.shape}")
-        if succ.ndim == 3:
-            if horizon is None:
-                raise ValueError("stationary successor lists of shape (S, A, K) need horizon=H")
-            stationary = True
-        elif succ.ndim == 4:
-            stationary = False
-            if horizon is not None and int(horizon) != succ.shape[0]:
-                raise ValueError(f"horizon={horizon} does not match next_states.shape[0]={succ.shape[0]}")
-            horizon = succ.shape[0]
-        else:
-            raise ValueError(f"next_states must have shape (S, A, K) or (H, S, A, K), got {succ.shape}")
-        H = int(horizon)
-        if H < 1 or H != horizon:
-            raise ValueError(f"horizon must be a positive integer, got {horizon}")
+        stationary, H = _stationary_and_horizon(
+            succ, horizon, "next_states", "stationary successor lists of shape (S, A, K) need horizon=H",
+            f"next_states must have shape (S, A, K) or (H, S, A, K), got {succ.shape}")
         S, A, K = succ.shape[-3:]
         if S < 1 or A < 1 or K < 1:
             raise ValueError(f"next_states must have shape (S, A, K) or (H, S, A, K) with S, A, K >= 1, "
                              f"got {succ.shape}")
         succ4, prob4 = (succ[None], prob[None]) if stationary else (succ, prob)
         T = succ4.shape[0]
-        where = (lambda t, s, a: f"(s={s}, a={a})") if stationary else (lambda t, s, a: f"(t={t}, s={s}, a={a})")
-        if (prob4 < 0).any():
-            t, s, a, k = (int(i) for i in np.argwhere(prob4 < 0)[0])
-            raise ValueError(f"probs has a negative probability {float(prob4[t, s, a, k])!r} at "
-                             f"{where(t, s, a)}, entry {k}")
+        _check_kernel(prob, stationary, "probs", "entry")
         out_of_range = (prob4 > 0) & ((succ4 < 0) | (succ4 >= S))
         if out_of_range.any():
             t, s, a, k = (int(i) for i in np.argwhere(out_of_range)[0])
-            raise ValueError(f"next_states[{where(t, s, a)}, {k}] = {int(succ4[t, s, a, k])} is not a "
-                             f"state in 0..{S - 1}")
-        sums = prob4.sum(axis=-1)
-        bad = np.abs(sums - 1.0) > ROW_SUM_TOL
-        if bad.any():
-            t, s, a = (int(i) for i in np.argwhere(bad)[0])
-            raise ValueError(f"probs is not stochastic: row {where(t, s, a)} sums to "
-                             f"{float(sums[t, s, a])!r}, not 1")
+            raise ValueError(f"next_states[{_row_name(t, s, a, stationary)}, {k}] = {int(succ4[t, s, a, k])} "
+                             f"is not a state in 0..{S - 1}")
 
         r = _as_float_array(r, "r", False)
         rew4 = reward_sa = None
@@ -311,7 +274,7 @@ class FiniteMDP:
         self = cls.__new__(cls)
         kernel = SparseKernel(succ4, prob4, rew4, _read_only(expected),
                               None if reward_sa is None else _read_only(reward_sa), stationary)
-        self._finish(kernel, mu, allowed, state_names, action_names, H, S, A, stationary)
+        self._finish(kernel, mu, allowed, state_names, action_names)
         return self
 
     # ------------------------------------------------------------------ kernel interface
@@ -393,8 +356,6 @@ class FiniteMDP:
         else:
             er = self.expected_reward
             r = er[0] if _is_time_broadcast(er) else er
-        if r.ndim == 4 and r.shape[0] == 1 and self.stationary:
-            r = r[0]
         allowed = self.allowed[0] if _is_time_broadcast(self.allowed) else self.allowed
         H = self.horizon
         if (self.stationary and not self.reward_depends_on_next_state and r.ndim == 3
@@ -433,17 +394,17 @@ class FiniteMDP:
     @property
     def n_states(self) -> int:
         """S, the number of states."""
-        return self._shape[1]
+        return self._kernel.S
 
     @property
     def n_actions(self) -> int:
         """A, the number of actions."""
-        return self._shape[2]
+        return self._kernel.A
 
     @property
     def horizon(self) -> int:
         """H, the number of decisions."""
-        return self._shape[0]
+        return self._kernel.H
 
     @property
     def reward_depends_on_next_state(self) -> bool:
@@ -467,10 +428,7 @@ class FiniteMDP:
                       action_names=self.action_names, horizon=self.horizon if self.stationary else None)
         k = self._kernel
         if k.sparse:
-            if k.on_next:
-                r = k.rew[0] if _is_time_broadcast(k.rew) else k.rew
-            else:
-                r = k.reward_sa[0] if _is_time_broadcast(k.reward_sa) else k.reward_sa
+            r = k.rewards[0] if _is_time_broadcast(k.rewards) else k.rewards
             args = dict(next_states=k.succ[0] if self.stationary else k.succ,
                         probs=k.prob[0] if self.stationary else k.prob, r=r, **common)
             args.update(changes)
@@ -554,20 +512,51 @@ def _is_time_broadcast(arr: np.ndarray) -> bool:
     return arr.ndim >= 1 and arr.strides[0] == 0
 
 
-def _check_kernel(P: np.ndarray, stationary: bool) -> None:
-    """Raise a ValueError naming the first (t, s, a) whose row is not a probability vector."""
+def _stationary_and_horizon(arr: np.ndarray, horizon, name: str, needs_horizon: str, bad_shape: str):
+    """``(stationary, H)`` of a kernel array of 3 axes (stationary) or 4 (one kernel per time).
+
+    ``horizon`` is required for a stationary array and checked against ``arr.shape[0]`` otherwise;
+    ``needs_horizon`` and ``bad_shape`` are the messages of a missing horizon and of a wrong ndim.
+    """
+    if arr.ndim == 3:
+        if horizon is None:
+            raise ValueError(needs_horizon)
+        stationary = True
+    elif arr.ndim == 4:
+        stationary = False
+        if horizon is not None and int(horizon) != arr.shape[0]:
+            raise ValueError(f"horizon={horizon} does not match {name}.shape[0]={arr.shape[0]}")
+        horizon = arr.shape[0]
+    else:
+        raise ValueError(bad_shape)
+    H = int(horizon)
+    if H < 1 or H != horizon:
+        raise ValueError(f"horizon must be a positive integer, got {horizon}")
+    return stationary, H
+
+
+def _row_name(t: int, s: int, a: int, stationary: bool) -> str:
+    return f"(s={s}, a={a})" if stationary else f"(t={t}, s={s}, a={a})"
+
+
+def _check_kernel(P: np.ndarray, stationary: bool, what: str = "P", entry: str = "next state") -> None:
+    """Raise a ValueError naming the first (t, s, a) whose row is not a probability vector.
+
+    ``P`` is (S, A, K) when stationary, else (H, S, A, K): dense rows (``entry`` "next state") or
+    successor lists (``entry`` "entry").
+    """
     P4 = P[None] if stationary else P
     if P4.size and P4.min() < 0:
         neg = P4 < 0
-        t, s, a, s2 = (int(i) for i in np.argwhere(neg)[0])
-        where = f"(s={s}, a={a})" if stationary else f"(t={t}, s={s}, a={a})"
-        raise ValueError(f"P has a negative probability {float(P4[t, s, a, s2])!r} at {where}, next state {s2}")
+        t, s, a, k = (int(i) for i in np.argwhere(neg)[0])
+        raise ValueError(f"{what} has a negative probability {float(P4[t, s, a, k])!r} at "
+                         f"{_row_name(t, s, a, stationary)}, {entry} {k}")
     sums = P4.sum(axis=-1)
     bad = np.abs(sums - 1.0) > ROW_SUM_TOL
     if bad.any():
         t, s, a = (int(i) for i in np.argwhere(bad)[0])
-        where = f"(s={s}, a={a})" if stationary else f"(t={t}, s={s}, a={a})"
-        raise ValueError(f"P is not stochastic: row {where} sums to {float(sums[t, s, a])!r}, not 1")
+        raise ValueError(f"{what} is not stochastic: row {_row_name(t, s, a, stationary)} sums to "
+                         f"{float(sums[t, s, a])!r}, not 1")
 
 
 def _reward_view(r: np.ndarray, H: int, S: int, A: int, stationary: bool):

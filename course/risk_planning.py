@@ -159,37 +159,28 @@ class _StepTables:
     def __init__(self, mdp: FiniteMDP):
         def step(t):
             if mdp.is_sparse:
-                return sparse_step(t)
-            P_t = mdp.P[t]
-            positive = P_t > 0
-            counts = positive.sum(axis=-1)
-            K = int(counts.max())
-            succ = np.argsort(~positive, axis=-1, kind="stable")[..., :K]  # possible next states first
-            padding = np.arange(K) >= counts[..., None]
-            succ = np.where(padding, succ[..., :1], succ)
-            weights = np.take_along_axis(P_t / P_t.sum(axis=-1, keepdims=True), succ, axis=-1)
-            weights[padding] = 0.0
-            rewards = np.take_along_axis(np.asarray(mdp.r[t]), succ, axis=-1)
+                # canonical successor lists: positive entries first, padding repeats the first successor
+                succ, prob, rew = _rows(mdp, t)
+                weights = prob / prob.sum(axis=-1, keepdims=True)
+                rewards = np.where(prob > 0, rew, rew[..., :1])
+                r_abs = float(np.abs(rewards).max())
+            else:
+                P_t = mdp.P[t]
+                positive = P_t > 0
+                counts = positive.sum(axis=-1)
+                K = int(counts.max())
+                succ = np.argsort(~positive, axis=-1, kind="stable")[..., :K]  # possible next states first
+                padding = np.arange(K) >= counts[..., None]
+                succ = np.where(padding, succ[..., :1], succ)
+                weights = np.take_along_axis(P_t / P_t.sum(axis=-1, keepdims=True), succ, axis=-1)
+                weights[padding] = 0.0
+                rewards = np.take_along_axis(np.asarray(mdp.r[t]), succ, axis=-1)
+                r_abs = float(np.abs(mdp.r[t]).max())
             as_leading = lambda x: np.ascontiguousarray(np.moveaxis(x, -1, 0))
             return (as_leading(succ), as_leading(weights)[..., None], as_leading(rewards)[..., None],
-                    float(np.ptp(rewards)), float(np.abs(mdp.r[t]).max()), np.array(mdp.allowed[t]))
+                    float(np.ptp(rewards)), r_abs, np.array(mdp.allowed[t]))
 
-        def sparse_step(t):
-            # canonical successor lists: positive entries first, padding repeats the first successor
-            succ, prob, rew = _rows(mdp, t)
-            weights = np.asarray(prob) / np.asarray(prob).sum(axis=-1, keepdims=True)
-            positive = prob > 0
-            rewards = np.where(positive, rew, np.take_along_axis(np.asarray(rew), np.zeros_like(succ[..., :1]), -1))
-            as_leading = lambda x: np.ascontiguousarray(np.moveaxis(x, -1, 0))
-            return (as_leading(succ), as_leading(weights)[..., None], as_leading(rewards)[..., None],
-                    float(np.ptp(rewards)), float(np.abs(rewards).max()), np.array(mdp.allowed[t]))
-
-        if mdp.is_sparse:
-            kernel = mdp._kernel
-            reward = kernel.rew if kernel.on_next else kernel.reward_sa
-            constant = all(arr.strides[0] == 0 for arr in (kernel.succ, kernel.prob, reward, mdp.allowed))
-        else:
-            constant = all(arr.strides[0] == 0 for arr in (mdp.P, mdp.r, mdp.allowed))
+        constant = all(arr.strides[0] == 0 for arr in (*mdp._kernel.time_arrays(), mdp.allowed))
         self.steps = [step(0)] * mdp.horizon if constant else [step(t) for t in range(mdp.horizon)]
 
 
@@ -560,16 +551,8 @@ def _sum_scale(mdp: FiniteMDP) -> float:
     Only transitions of positive probability count, so that an arbitrary reward on an impossible
     transition does not coarsen the tolerance.
     """
-    if mdp.is_sparse:
-        kernel = mdp._kernel
-        reward = kernel.rew if kernel.on_next else kernel.reward_sa
-        times = range(1 if all(x.strides[0] == 0 for x in (kernel.prob, reward)) else mdp.horizon)
-        largest = 0.0
-        for t in times:
-            _, prob, rew = _rows(mdp, t)
-            largest = max(largest, float(np.max(np.where(prob > 0, np.abs(rew), 0.0))))
-    else:
-        largest = float(np.max(np.where(mdp.P > 0, np.abs(mdp.r), 0.0)))
+    constant = all(x.strides[0] == 0 for x in mdp._kernel.time_arrays())
+    largest = max(float(np.abs(mdp.transitions(t)[3]).max()) for t in range(1 if constant else mdp.horizon))
     return max(1.0, mdp.horizon * largest)
 
 

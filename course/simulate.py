@@ -192,29 +192,26 @@ def simulate(mdp: FiniteMDP, policy, n: int, rng, initial_state=None, *, compact
         s0 = np.full(n, int(initial_state), dtype=np.int64)
     choose = _action_chooser(mdp, policy)
     if returns_only:
-        state = s0
         returns = np.zeros(n)
-        for t in range(H):
-            a = choose(t, state[:, None], None, None, rng)
-            row = state * A + a
-            state, reward = mdp.sampler(t).sample(row, rng.random(n))
-            returns += reward
-        return Trajectories(None, None, None, returns)
-    # time-major while simulating (each step writes one contiguous row), transposed at the end
-    states = np.empty((H + 1, n), dtype=s_dtype)
-    actions = np.empty((H, n), dtype=a_dtype)
-    rewards = np.empty((H, n), dtype=np.float64)
-    states[0] = s0
+    else:
+        # time-major while simulating (each step writes one contiguous row), transposed at the end
+        states = np.empty((H + 1, n), dtype=s_dtype)
+        actions = np.empty((H, n), dtype=a_dtype)
+        rewards = np.empty((H, n), dtype=np.float64)
+        states[0] = s0
     current = s0
     for t in range(H):
         if markov:
             a = choose(t, current[:, None], None, None, rng)
         else:
             a = choose(t, states[: t + 1].T, actions[:t].T, rewards[:t].T, rng)
-        actions[t] = a
-        row = current * A + a
-        current, rewards[t] = mdp.sampler(t).sample(row, rng.random(n))
-        states[t + 1] = current
+        current, reward = mdp.sampler(t).sample(current * A + a, rng.random(n))
+        if returns_only:
+            returns += reward
+        else:
+            actions[t], rewards[t], states[t + 1] = a, reward, current
+    if returns_only:
+        return Trajectories(None, None, None, returns)
     return Trajectories(np.ascontiguousarray(states.T), np.ascontiguousarray(actions.T),
                         np.ascontiguousarray(rewards.T), rewards.sum(axis=0))
 

@@ -58,8 +58,9 @@ PIXEL_RATIO = 2
 #: Width of every slider's description, so that the tracks of a panel start at one x position
 #: (wide enough for the longest description of the sessions, "trajectories per step n").
 DESCRIPTION_WIDTH = "170px"
-#: Width of a whole slider: its description, its track and its readout.
-SLIDER_WIDTH = "500px"
+#: Width of a whole slider, in CSS pixels: its description, its track and its readout.
+_SLIDER_PIXELS = 500
+SLIDER_WIDTH = f"{_SLIDER_PIXELS}px"
 
 
 def _decimals(step: float) -> int:
@@ -209,21 +210,16 @@ class Interactive:
 
         canvas = figure.fig.canvas
         self._live = isinstance(canvas, ipywidgets.DOMWidget)  # ipympl
-        self.png = b""
         self.text = ""
-        self.css_size = self._css_size()
-        width, height = self.css_size
         if self._live:
             self.view = canvas
         else:
-            # at most the natural size, never stretched by the box; narrower areas shrink it
-            self.view = ipywidgets.Image(format="png", width=str(width), height=str(height),
-                                         layout=ipywidgets.Layout(width=f"{width}px", height="auto",
-                                                                  max_width="100%"))
+            # sized to the figure by each redraw (_fit_view); narrower output areas shrink it
+            self.view = ipywidgets.Image(format="png", layout=ipywidgets.Layout(height="auto", max_width="100%"))
             import matplotlib.pyplot as plt  # only to stop pyplot from showing a static copy
 
             plt.close(figure.fig)
-        self.label = ipywidgets.HTML(layout=ipywidgets.Layout(max_width=f"{max(width, 500)}px"))
+        self.label = ipywidgets.HTML(layout=ipywidgets.Layout(max_width=SLIDER_WIDTH))
         self.output = ipywidgets.Output()
         self.widget = Panel([*self.sliders.values(), self.label, self.view, self.output], self)
         self.callback = self._on_change
@@ -291,7 +287,7 @@ class Interactive:
         except TypeError as exc:
             raise ValueError(f"compute returned {sorted(kwargs)}, which figure.update does not accept: {exc}") from None
         self.figure.update(**kwargs)
-        if text is not None and str(text) != self.text:
+        if text is not None:
             self.text = str(text)
             # a block that wraps (a Label cuts its text at the end of one line)
             self.label.value = ('<div style="white-space: normal; line-height: 1.4; overflow-wrap: anywhere;">'
@@ -301,29 +297,41 @@ class Interactive:
         self.timings.append(elapsed)
         return elapsed
 
-    def _css_size(self) -> tuple[int, int]:
+    @property
+    def css_size(self) -> tuple[int, int]:
+        """The figure's width and height in CSS pixels, ``figsize * dpi`` ((0, 0) for a figure without a size)."""
         fig = self.figure.fig
-        if not hasattr(fig, "get_size_inches"):  # a live canvas sizes itself
+        if not hasattr(fig, "get_size_inches"):
             return 0, 0
         width, height = fig.get_size_inches() * fig.dpi
         return int(round(width)), int(round(height))
 
+    @property
+    def png(self) -> bytes:
+        """The last PNG drawn (empty with a live canvas)."""
+        return b"" if self._live else bytes(self.view.value)
+
+    def _fit_view(self) -> None:
+        """Size the text and the image to the figure, which may be resized after the panel is built.
+
+        Setting a trait to its current value sends nothing to the browser.
+        """
+        width, height = self.css_size
+        self.label.layout.max_width = f"{max(width, _SLIDER_PIXELS)}px"
+        if not self._live:                        # at most the figure's own size, never stretched
+            self.view.width, self.view.height = str(width), str(height)
+            self.view.layout.width = f"{width}px"
+
     def _redraw(self) -> None:
+        self._fit_view()
         if self._live:
             self.figure.fig.canvas.draw_idle()
             return
-        size = self._css_size()
-        if size != self.css_size:  # the figure was resized after the panel was built
-            self.css_size = size
-            self.view.width, self.view.height = (str(n) for n in size)
-            self.view.layout.width = f"{size[0]}px"
-            self.label.layout.max_width = f"{max(size[0], 500)}px"
         buffer = io.BytesIO()
         # fast zlib level: the draw dominates, and the PNG only travels to the browser
         self.figure.fig.savefig(buffer, format="png", dpi=PIXEL_RATIO * self.figure.fig.dpi,
                                 pil_kwargs={"compress_level": 1})
-        self.png = buffer.getvalue()
-        self.view.value = self.png
+        self.view.value = buffer.getvalue()
 
     def _repr_mimebundle_(self, **kwargs):
         return self.widget._repr_mimebundle_(**kwargs)

@@ -1,14 +1,16 @@
 """The grader of the course kit: author a session once, generate the student notebook, grade a class.
 
 One module per step: :mod:`grader.authoring` reads a session source, :mod:`grader.assign`
-writes the student notebook, :mod:`grader.lms` collects an LMS download into a folder,
-:mod:`grader.intake` reads the submissions, :mod:`grader.run` executes one in a jailed kernel
+writes the student notebook, :mod:`grader.lms` collects an LMS download into a folder (reading it with
+:mod:`grader.lms_entries`), :mod:`grader.finding` lists a folder's submissions and
+:mod:`grader.intake` reads each one, :mod:`grader.run` executes one in a jailed kernel
 (:mod:`grader.sandbox`, with :mod:`grader.cgroup` and :mod:`grader.watch` bounding it as a
 whole, and :mod:`grader.kernel` launching it), :mod:`grader.answers` reads the answers inside
 the kernel and :mod:`grader.extract` and :mod:`grader.compare` check and score them in the
 grader, :mod:`grader.batch` grades a folder (locally, or on a Dask cluster with
 :mod:`grader.cluster`), :mod:`grader.report` writes the grade sheet and feedback pages,
-:mod:`grader.gradebook` keeps a course's grades and :mod:`grader.exports` writes the files an
+:mod:`grader.gradebook` keeps a course's grades (its command line in
+:mod:`grader.gradebook_cli`) and :mod:`grader.exports` writes the files an
 LMS imports, and :mod:`grader.similarity` ranks pairs of submissions by shared code.
 :mod:`grader.text` cleans text from submissions and :mod:`grader.files` removes what a
 notebook left behind.

@@ -93,13 +93,17 @@ def _real(x: float) -> str:
     return repr(x)
 
 
+#: What an exception of a class the notebook made is called in every message.
+OWN_CLASS = "an exception of its own class"
+
+
 def exception_name(exc) -> str:
-    """The class name of ``exc`` if it is a built-in exception class, else a fixed phrase."""
+    """The class name of ``exc`` if it is a built-in exception class, else :data:`OWN_CLASS`."""
     cls = type(exc)
     name = cls.__name__ if isinstance(cls.__name__, str) else ""
     if name in BUILTIN_EXCEPTIONS and _BUILTINS.get(name) is cls:
         return name
-    return "an exception of its own class"
+    return OWN_CLASS
 
 
 def type_name(obj) -> str:

@@ -7,7 +7,7 @@ The student notebook ``notebooks/<name>.ipynb`` is a pure function of the source
 - hidden cells are removed, and so are all outputs and execution counts;
 - right after the title cell comes a *setup cell* (metadata ``grader = {"setup": true}``)
   of a few lines that builds the self-check from the public specs (one compressed line,
-  decoded by ``grader.selfcheck.load_checker``), and after each question cell a
+  decoded by ``grader.selfcheck.make_checker``), and after each question cell a
   one-line cell ``check("<id>")`` (metadata ``grader = {"check": "<id>"}``);
 - cell ids are stable: ``<id>`` for a question cell, ``<id>-check`` for its check cell,
   ``self-check-setup`` for the setup cell, the source's own id for other cells;
@@ -42,11 +42,11 @@ _SETUP_TEMPLATE = '''\
 # graded (its type, shape, range, public examples). It knows only the public checks (the long
 # string below, compressed): never the graded answers, so it cannot tell you your grade.
 try:
-    from grader.selfcheck import load_checker
+    from grader.selfcheck import make_checker
 except ImportError:  # the course kit is not installed: no self-check
-    def load_checker(namespace, specs):
+    def make_checker(specs, namespace):
         return lambda qid=None: print("check needs the course kit: pip install -e .") or False
-check = load_checker(globals(), "{specs}")'''
+check = make_checker("{specs}", globals())'''
 
 
 def public_specs(session: Session) -> list[dict]:

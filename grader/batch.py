@@ -607,12 +607,9 @@ def _intake_fingerprint() -> str:
     return hashlib.sha256(Path(intake.__file__).read_bytes()).hexdigest()
 
 
-def _job_key(entry, reference_key: str, settings: Settings, intake_key: str) -> str:
-    """The job key of a submission from its bytes alone (no parsing: a rerun stays cheap)."""
-    if entry.problem:
-        digest, problem = "", entry.problem
-    else:
-        digest, problem = intake.file_digest(entry.path, settings.max_bytes)
+def _job_key(digest: str, problem: str, reference_key: str, settings: Settings,
+             intake_key: str) -> str:
+    """The job key of a submission from the hash of its bytes (no parsing: reruns stay cheap)."""
     return _digest(RESULT_SCHEMA, digest, problem, reference_key, settings.fingerprint(), intake_key)
 
 
@@ -637,7 +634,11 @@ def _grade_locked(session, found, out, results_dir, settings, graded, force, onl
                 if isinstance(previous, dict):
                     rows[entry.key] = previous  # not asked for: kept as it is
                 continue
-            job_key = _job_key(entry, reference_key, settings, intake_key)
+            if entry.problem:
+                digest, problem = "", entry.problem
+            else:
+                digest, problem = intake.file_digest(entry.path, max_bytes)
+            job_key = _job_key(digest, problem, reference_key, settings, intake_key)
             if (not force and only is None and isinstance(previous, dict)
                     and previous.get("job_key") == job_key and not previous.get("transient")):
                 rows[entry.key] = previous
@@ -646,6 +647,8 @@ def _grade_locked(session, found, out, results_dir, settings, graded, force, onl
                 read = intake.Intake(None, entry.problem)
             else:
                 read = intake.read_submission(entry.path, session, max_bytes=max_bytes)
+                if read.digest and read.digest != digest:  # the file changed in between:
+                    job_key = _job_key(read.digest, "", reference_key, settings, intake_key)
             if read.error:
                 rows[entry.key] = write_row(results_dir, entry.key, ungraded_row(
                     session, entry.student, job_key, "invalid", read.error, level))

@@ -36,9 +36,10 @@ import errno
 import functools
 import os
 import secrets
-import signal
 import subprocess
 import time
+
+from grader import watch
 
 #: Prefix of the groups made here.
 PREFIX = "gk-"
@@ -49,20 +50,12 @@ PIDS_SLACK = 32
 
 def _mounts() -> list[tuple[str, str, set[str]]]:
     """``(mount point, file system type, super options)`` of the cgroup mounts."""
-    found = []
     try:
-        with open("/proc/self/mountinfo") as handle:
-            lines = handle.read().splitlines()
+        table = watch.mounts()
     except OSError:
-        return found
-    for line in lines:
-        left, _, right = line.partition(" - ")
-        fields, tail = left.split(), right.split()
-        if len(fields) < 5 or len(tail) < 3 or tail[0] not in ("cgroup", "cgroup2"):
-            continue
-        point = fields[4].replace("\\040", " ")
-        found.append((point, tail[0], set(tail[2].split(","))))
-    return found
+        return []
+    return [(point, kind, options) for _, point, kind, options in table
+            if kind in ("cgroup", "cgroup2")]
 
 
 def _own_paths() -> dict[str, str]:
@@ -114,6 +107,43 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def _members(folders) -> set[int]:
+    """Ids of the processes in the group folders ``folders``."""
+    found: set[int] = set()
+    for folder in folders:
+        try:
+            found.update(int(p) for p in _read(os.path.join(folder, "cgroup.procs")).split())
+        except (OSError, ValueError):
+            continue
+    return found
+
+
+def _empty(folders) -> int:
+    """SIGKILL every process of the group folders until none is left (within 5 seconds);
+    return how many were killed."""
+    for folder in folders:  # cgroup v2 (Linux 5.14): the kernel kills the whole group
+        if os.path.exists(os.path.join(folder, "cgroup.kill")):
+            try:
+                _write(os.path.join(folder, "cgroup.kill"), "1")
+            except OSError:
+                pass
+    return watch.kill_found(lambda: _members(folders), pause=0.01)
+
+
+def _remove(folders) -> None:
+    """Empty the group folders ``folders`` and remove them (retrying while busy)."""
+    _empty(folders)
+    for folder in reversed(folders):
+        for _ in range(200):
+            try:
+                os.rmdir(folder)
+                break
+            except FileNotFoundError:
+                break
+            except OSError:
+                time.sleep(0.01)
+
+
 def _sweep(base: str) -> None:
     """Remove the groups of graders that are gone (``gk-<pid>-...`` with pid dead), killing
     what their jails left running (level none has no pid namespace to end it)."""
@@ -123,25 +153,8 @@ def _sweep(base: str) -> None:
         return
     for entry in entries:
         pid = entry.name[len(PREFIX):].split("-", 1)[0]
-        if not pid.isdigit() or _alive(int(pid)):
-            continue
-        for _ in range(50):
-            try:
-                left = [int(p) for p in _read(os.path.join(entry.path, "cgroup.procs")).split()]
-            except (OSError, ValueError):
-                left = []
-            for stray in left:
-                try:
-                    os.kill(stray, signal.SIGKILL)
-                except OSError:
-                    pass
-            try:
-                os.rmdir(entry.path)
-                break
-            except OSError:
-                if not left:
-                    break
-                time.sleep(0.01)
+        if pid.isdigit() and not _alive(int(pid)):
+            _remove([entry.path])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -249,8 +262,8 @@ class Group:
                 os.mkdir(folder)
                 self.folders.append(folder)
                 self._configure(controller, folder, memory, tasks)
-            self._procs = [os.path.join(f, "cgroup.procs") for f in self.folders]
-            for path in self._procs:
+            for folder in self.folders:
+                path = os.path.join(folder, "cgroup.procs")
                 if not os.access(path, os.W_OK):
                     raise PermissionError(errno.EACCES, "cannot join", path)
         except BaseException:
@@ -285,11 +298,13 @@ class Group:
     def join(self) -> None:
         """Move the calling process into the group (meant for ``preexec_fn``).
 
-        Raises :class:`OSError` if it cannot, so that the launch fails rather than run
-        unbounded.
+        Raises :class:`OSError` if it cannot (or the group was removed), so that the launch
+        fails rather than run unbounded.
         """
-        for path in self._procs:
-            fd = os.open(path, os.O_WRONLY)
+        if not self.folders:
+            raise OSError(errno.ENOENT, "the control group was removed")
+        for folder in self.folders:
+            fd = os.open(os.path.join(folder, "cgroup.procs"), os.O_WRONLY)
             try:
                 os.write(fd, b"0")
             finally:
@@ -301,13 +316,7 @@ class Group:
 
     def pids(self) -> set[int]:
         """Ids of the processes in the group."""
-        found: set[int] = set()
-        for path in getattr(self, "_procs", []):
-            try:
-                found.update(int(p) for p in _read(path).split())
-            except (OSError, ValueError):
-                continue
-        return found
+        return _members(self.folders)
 
     def memory(self) -> int | None:
         """Memory charged to the group now, in bytes."""
@@ -332,41 +341,12 @@ class Group:
 
     def kill(self) -> int:
         """SIGKILL every process of the group until it is empty; return how many."""
-        killed = 0
-        if self.version == 2 and self.folders:
-            try:
-                _write(os.path.join(self.folders[0], "cgroup.kill"), "1")
-            except OSError:
-                pass
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline:
-            pids = self.pids()
-            if not pids:
-                break
-            for pid in pids:
-                try:
-                    os.kill(pid, signal.SIGKILL)
-                    killed += 1
-                except OSError:
-                    pass
-            time.sleep(0.01)
-        return killed
+        return _empty(self.folders)
 
     def remove(self) -> None:
         """Kill what is left and remove the group's folders (retrying while busy)."""
-        if getattr(self, "_procs", None):
-            self.kill()
-        for folder in reversed(self.folders):
-            for _ in range(200):
-                try:
-                    os.rmdir(folder)
-                    break
-                except FileNotFoundError:
-                    break
-                except OSError:
-                    time.sleep(0.01)
+        _remove(self.folders)
         self.folders = []
-        self._procs = []
 
 
 def _works(place: Place) -> bool:

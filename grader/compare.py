@@ -38,11 +38,10 @@ from collections import Counter
 
 import numpy as np
 
-from grader.answers import BUILTIN_EXCEPTIONS
+from grader.answers import BUILTIN_EXCEPTIONS, OWN_CLASS
 from grader.authoring import DEFAULT_TOLERANCE, Question
 
 _NUMBER_TYPES = ("int", "float")
-_OWN_CLASS = "an exception of its own class"
 _CLASS_WORD = re.compile(r"raised ([A-Za-z_][A-Za-z0-9_]*)")
 
 
@@ -225,8 +224,8 @@ def same_value(answer: dict, reference: dict, *, rtol: float = DEFAULT_TOLERANCE
 
 
 def exception_words(name) -> str:
-    """``name`` if it is a built-in exception class name, else "an exception of its own class"."""
-    return name if isinstance(name, str) and name in BUILTIN_EXCEPTIONS else _OWN_CLASS
+    """``name`` if it is a built-in exception class name, else :data:`grader.answers.OWN_CLASS`."""
+    return name if isinstance(name, str) and name in BUILTIN_EXCEPTIONS else OWN_CLASS
 
 
 def _message(answer) -> str:

@@ -66,14 +66,11 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from grader.gradebook import Gradebook, SessionInfo
+from grader.report import csv_cell, format_points, write_atomically
 from grader.text import clean_text
 
-#: First characters that make a spreadsheet read a cell as a formula.
-FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
 #: The student columns of a Canvas import, in order.
 CANVAS_STUDENT_COLUMNS = ("Student", "ID", "SIS User ID", "SIS Login ID", "Section")
-#: Longest text cell written (characters).
-MAX_CELL = 500
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,31 +94,19 @@ class Export:
     rows: int
     warnings: tuple[str, ...] = ()
 
-    def to_bytes(self) -> bytes:
-        """The file's bytes: UTF-8, with the byte-order mark when :attr:`bom`."""
-        return (b"\xef\xbb\xbf" if self.bom else b"") + self.text.encode("utf-8")
-
     def write(self, path) -> None:
         """Write the file atomically to ``path`` (see :func:`grader.report.write_atomically`)."""
-        from grader.report import write_atomically
-
         write_atomically(Path(path), ("\ufeff" if self.bom else "") + self.text)
 
 
-def text_cell(value) -> str:
-    """A text cell: cleaned, and prefixed with ``'`` if a spreadsheet would read a formula."""
-    text = clean_text("" if value is None else value, MAX_CELL)
-    return "'" + text if text.startswith(FORMULA_STARTS) else text
+#: A text cell: cleaned, and prefixed with ``'`` if a spreadsheet would read a formula
+#: (the quoting of ``grades.csv``, :mod:`grader.report`).
+text_cell = csv_cell
 
 
 def points_cell(value) -> str:
-    """Points with a decimal point and at most 4 decimals; ``""`` for no grade."""
-    if value is None:
-        return ""
-    value = round(float(value), 4)
-    if value == int(value):
-        return str(int(value))
-    return f"{value:.4f}".rstrip("0").rstrip(".")
+    """Points as :func:`grader.report.format_points` writes them; ``""`` for no grade."""
+    return "" if value is None else format_points(value)
 
 
 def _csv(rows: list[list[str]]) -> str:
@@ -239,14 +224,15 @@ def canvas_export(book: Gradebook, session: str | None = None, *,
             warnings.append(f"no Canvas assignment id for {s.session_id}: Canvas will match the "
                             f"title {s.title!r} or offer to create a new assignment "
                             f"(give --canvas-assignment {s.session_id}=ID)")
+    blank = [""] * (len(CANVAS_STUDENT_COLUMNS) - 2)  # the SIS and section columns
     lines = [[text_cell(c) for c in (*CANVAS_STUDENT_COLUMNS, *titles)],
-             ["Points Possible", "", "", "", "", *(points_cell(s.max_points) for s in sessions)]]
+             ["Points Possible", "", *blank, *(points_cell(s.max_points) for s in sessions)]]
     not_numbers = []
     for row in students:
         if not (row["student"].isascii() and row["student"].isdigit()):
             not_numbers.append(row["student"])
         lines.append([text_cell(row["name"] or row["student"]), text_cell(row["student"]),
-                      "", "", "", *(points_cell(row["points"][s.session_id]) for s in sessions)])
+                      *blank, *(points_cell(row["points"][s.session_id]) for s in sessions)])
     if not_numbers:
         warnings.append(f"{len(not_numbers)} student id(s) are not Canvas user ids (numbers); "
                         f"Canvas will match them on the name: "

@@ -1,25 +1,12 @@
-"""Find the submissions of a folder and read each one into a clean notebook, or say why not.
+"""Read one submission into a clean notebook, or say why not; finding them is :mod:`grader.finding`.
 
 Layout: a submissions folder holds ``<student>.ipynb`` files, or ``<student>/`` folders with
-exactly one notebook each (any name, at most :data:`MAX_FOLDER_DEPTH` folders down;
-``.ipynb_checkpoints`` and other hidden entries are ignored). The student id is the file
-stem or the folder name.
+exactly one notebook each; :func:`find_submissions`, :func:`file_key`, :func:`display_name`,
+:class:`Submission` and the folder and key limits live in :mod:`grader.finding` and are
+importable from here too.
 
 What is guaranteed
 ------------------
-:func:`find_submissions` raises only ``ValueError``, and only when the submissions folder
-itself is missing, is not a folder or cannot be listed. For any entry whatsoever (a named
-pipe, a device, a symbolic link, a name that is not UTF-8, a folder nested thousands of
-levels deep or holding a million files) it neither raises nor blocks: it only lists folders
-and reads file types (``lstat``), never opens a file, and scans at most
-:data:`MAX_FOLDER_ENTRIES` entries and :data:`MAX_FOLDER_DEPTH` levels per student folder.
-Student ids are display text: the raw bytes of a name are decoded as UTF-8, else cp1252,
-else Latin-1 (``Jos\\xe9`` gives ``José``), put in NFC form and cleaned with
-:func:`grader.text.clean_text` (no control or bidirectional characters). The result holds
-at most one entry per student id: when several entries give the same id (a file and a
-folder, the same name in NFC and NFD, in UTF-8 and Latin-1), that id gets a single entry
-with ``path=None`` and a ``problem`` naming every one of them; nothing is merged.
-
 :func:`read_submission` never raises and never blocks, whatever the file: every failure,
 including ``RecursionError`` and ``MemoryError``, becomes an :class:`Intake` whose ``error``
 says in plain words what is wrong, and the batch records an ``invalid`` row and goes on.
@@ -58,9 +45,6 @@ the notebook is refused (``invalid``), since grading it against the wrong answer
 produce a confusing zero. A notebook without that metadata (a fresh notebook, or one whose
 metadata an editor dropped) is graded anyway: answers are found by name, so the work of a
 student whose tool lost the metadata still counts; the row's message notes it.
-
-Result files are named by :func:`file_key`, which is injective and always gives a valid file
-name of at most :data:`MAX_KEY_BYTES` bytes (see there).
 """
 
 from __future__ import annotations
@@ -79,55 +63,28 @@ from pathlib import Path
 
 import nbformat
 
-from grader.text import clean_text
+from grader.finding import (
+    MAX_FOLDER_DEPTH, MAX_FOLDER_ENTRIES, MAX_KEY_BYTES, Submission, display_name, file_key,
+    find_submissions)
+from grader.text import clean_text, encodable
+
+__all__ = [  # the names of grader.finding are re-exported: grader.intake offers them all
+    "MAX_BYTES", "MAX_CELLS", "MAX_FOLDER_DEPTH", "MAX_FOLDER_ENTRIES", "MAX_KEY_BYTES",
+    "MAX_METADATA_DEPTH", "MAX_METADATA_ITEMS", "Intake", "Submission", "display_name",
+    "file_digest", "file_key", "find_submissions", "megabytes", "read_capped", "read_submission"]
 
 #: Default size cap of one submission file, in bytes.
 MAX_BYTES = 20 * 1024**2
 #: Most cells a submission may have (the course's notebooks have well under 200).
 MAX_CELLS = 2_000
-#: Longest file key, in bytes (the key gets ``.json`` or ``.html`` appended).
-MAX_KEY_BYTES = 100
 #: Deepest nesting of metadata kept (levels below the metadata object).
 MAX_METADATA_DEPTH = 32
 #: Most metadata values (of the notebook and all its cells together) kept.
 MAX_METADATA_ITEMS = 100_000
-#: Deepest folder below a student's folder searched for the notebook.
-MAX_FOLDER_DEPTH = 8
-#: Most entries scanned inside one student's folder.
-MAX_FOLDER_ENTRIES = 10_000
 
-# Bytes a file key keeps as themselves; every other byte of the UTF-8 form is "~XX".
-_KEY_SAFE = frozenset(b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789._@+-")
-_KEY_ESCAPE = "~"
-_KEY_LONG = "~~"  # never made by the escape form: there "~" is always followed by hex digits
-_KEY_PREFIX = MAX_KEY_BYTES - len(_KEY_LONG) - 64
 _CELL_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _RESERVED_PREFIX = "grader_"
 _CELL_KINDS = ("code", "markdown", "raw")
-
-
-@dataclasses.dataclass(frozen=True)
-class Submission:
-    """One entry of a submissions folder.
-
-    Attributes
-    ----------
-    student : str
-        The student id (file stem or folder name, decoded and cleaned for display).
-    path : pathlib.Path or None
-        The notebook file; ``None`` when the entry has no usable notebook.
-    problem : str
-        Why the entry cannot be graded ("" when it can be read).
-    """
-
-    student: str
-    path: Path | None
-    problem: str = ""
-
-    @property
-    def key(self) -> str:
-        """A file-name-safe version of the student id, unique per id (:func:`file_key`)."""
-        return file_key(self.student)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,240 +111,15 @@ class Intake:
     digest: str = ""
 
 
-# --------------------------------------------------------------------------- names
-
-def file_key(student) -> str:
-    """A file name for ``student``'s result and feedback files: injective, safe, bounded.
-
-    Parameters
-    ----------
-    student : str
-        Any text (lone surrogates included); another object is converted with ``str``.
-
-    Returns
-    -------
-    str
-        The *escape form*: the UTF-8 bytes of ``student`` (lone surrogates encoded with
-        ``surrogatepass``), where ``A-Z a-z 0-9 . _ @ + -`` stand for themselves and every
-        other byte, a leading ``.`` and ``~`` itself included, is written ``~XX`` (two
-        upper-case hex digits). ``alice.smith`` stays ``alice.smith``; ``José`` gives
-        ``Jos~C3~A9``. Decoding the escape form gives ``student`` back, so two ids never
-        share it. When it is empty or longer than :data:`MAX_KEY_BYTES`, the key is instead
-        its first characters (at most 34, never cutting an escape) followed by ``~~`` and
-        the SHA-256 (hex) of the UTF-8 bytes: ``~~`` never occurs in an escape form, so a
-        long key never equals a short one, and two long keys are equal only for equal
-        SHA-256 digests. The key is at most 100 ASCII bytes, never starts with ``.``, and
-        holds no ``/``, no NUL and no space.
-    """
-    text = student if isinstance(student, str) else str(student)
-    raw = str.__str__(text).encode("utf-8", "surrogatepass")
-    # each byte gives at least one character: only the start of a long id needs escaping
-    escaped = "".join(chr(b) if b in _KEY_SAFE and not (i == 0 and b == 0x2E) else f"~{b:02X}"
-                      for i, b in enumerate(raw[:MAX_KEY_BYTES + 1]))
-    if escaped and len(escaped) <= MAX_KEY_BYTES:
-        return escaped
-    prefix = escaped[:_KEY_PREFIX]
-    cut = prefix.rfind(_KEY_ESCAPE, max(0, len(prefix) - 2))
-    if cut >= 0:  # do not keep half of an escape
-        prefix = prefix[:cut]
-    return prefix + _KEY_LONG + hashlib.sha256(raw).hexdigest()
-
-
-def display_name(name) -> str:
-    """A file or folder name as the text to show and to use as a student id.
-
-    Parameters
-    ----------
-    name : str or bytes
-        A name as ``os.listdir`` gives it (undecodable bytes as surrogate escapes).
-
-    Returns
-    -------
-    str
-        The raw bytes decoded as UTF-8, else as cp1252, else as Latin-1, in NFC form and
-        cleaned with :func:`grader.text.clean_text` (no length cut). Never raises.
-    """
-    try:
-        raw = bytes(name) if isinstance(name, (bytes, bytearray)) else os.fsencode(name)
-    except (UnicodeError, TypeError, ValueError):
-        return clean_text(name, None)
-    for codec in ("utf-8", "cp1252", "latin-1"):
-        try:
-            return clean_text(raw.decode(codec), None)
-        except UnicodeDecodeError:
-            continue
-    return clean_text(raw.decode("utf-8", "replace"), None)  # not reached: latin-1 decodes all
-
-
-# --------------------------------------------------------------------------- finding
-
-@dataclasses.dataclass
-class _Claim:
-    """An entry of the submissions folder, claiming a student id."""
-
-    student: str
-    label: str
-    notebooks: list
-    problem: str = ""
-
-
-def _notebooks_in(folder: Path) -> tuple[list[Path], bool]:
-    """The notebooks under ``folder`` and whether the search stopped at a limit.
-
-    Hidden entries are skipped, symbolic links to folders are not followed, at most
-    :data:`MAX_FOLDER_DEPTH` levels and :data:`MAX_FOLDER_ENTRIES` entries are looked at.
-    Nothing is opened except folders (``scandir``); an unreadable folder below ``folder``
-    is skipped (and counts as a limit); ``OSError`` if ``folder`` itself cannot be listed.
-    """
-    found: list[Path] = []
-    cut = False
-    seen = 0
-    stack = [(str(folder), 0)]
-    while stack and seen <= MAX_FOLDER_ENTRIES:
-        here, depth = stack.pop()
-        entries = []
-        try:
-            with os.scandir(here) as listing:
-                for entry in listing:
-                    seen += 1
-                    if seen > MAX_FOLDER_ENTRIES:
-                        cut = True
-                        break
-                    entries.append(entry)
-        except OSError:
-            if here == str(folder):
-                raise  # the student's folder itself: told by find_submissions
-            cut = True
-            continue
-        for entry in sorted(entries, key=lambda e: e.name, reverse=True):
-            if entry.name.startswith("."):
-                continue
-            try:
-                is_dir = entry.is_dir(follow_symlinks=False)
-            except OSError:
-                continue
-            if is_dir:
-                if depth < MAX_FOLDER_DEPTH:
-                    stack.append((entry.path, depth + 1))
-                else:
-                    cut = True
-            elif entry.name.endswith(".ipynb"):
-                found.append(Path(entry.path))
-    return sorted(found), cut
-
-
-def _relative_label(folder: Path, path: Path) -> str:
-    try:
-        parts = path.relative_to(folder).parts
-    except ValueError:
-        parts = (path.name,)
-    return "/".join(display_name(part) for part in parts)
-
-
-def _claim(folder: Path, name: str) -> _Claim | None:
-    """What the entry ``name`` of ``folder`` claims; ``None`` for an entry to ignore."""
-    path = folder / name
-    mode = os.lstat(path).st_mode
-    if stat.S_ISDIR(mode):
-        student = display_name(name)
-        notebooks, cut = _notebooks_in(path)
-        problem = ""
-        if not notebooks:
-            problem = "the folder holds no .ipynb notebook"
-            if cut:
-                problem += (f" (searched at most {MAX_FOLDER_DEPTH} folders deep and "
-                            f"{MAX_FOLDER_ENTRIES} entries, skipping unreadable folders)")
-        return _Claim(student, student + "/", notebooks, problem)
-    if name.endswith(".ipynb"):
-        # any kind of file: read_submission refuses links, pipes and devices without opening them
-        return _Claim(display_name(name[:-len(".ipynb")]), display_name(name), [path])
-    if stat.S_ISLNK(mode):
-        try:
-            to_folder = stat.S_ISDIR(os.stat(path).st_mode)
-        except (OSError, ValueError):
-            to_folder = False
-        if to_folder:
-            student = display_name(name)
-            return _Claim(student, student + "/", [], "the folder is a symbolic link")
-    return None
-
-
-def _settled(folder: Path, student: str, claims: list[_Claim]) -> Submission:
-    """The one entry of ``student``, from every entry of the folder claiming that id."""
-    if len(claims) == 1:
-        claim = claims[0]
-        if claim.problem:
-            return Submission(student, None, claim.problem)
-        if len(claim.notebooks) == 1:
-            return Submission(student, claim.notebooks[0])
-        names = ", ".join(_relative_label(folder, p) for p in claim.notebooks[:5])
-        more = f" and {len(claim.notebooks) - 5} more" if len(claim.notebooks) > 5 else ""
-        return Submission(student, None, f"several notebooks for one student ({names}{more}); "
-                                         "keep exactly one")
-    labels = [c.label for c in claims]
-    names = ", ".join(labels[:5]) + (f" and {len(labels) - 5} more" if len(labels) > 5 else "")
-    problem = f"several entries for one student ({names}); keep exactly one"
-    if len(set(labels)) < len(labels):  # names that look the same once decoded
-        problem += (" (names that differ only in Unicode form, text encoding or control "
-                    "characters count as one student)")
-    return Submission(student, None, problem)
-
-
-def find_submissions(folder) -> list[Submission]:
-    """List the submissions of ``folder``, sorted by student id, one entry per id.
-
-    Parameters
-    ----------
-    folder : path-like
-        The submissions folder.
-
-    Returns
-    -------
-    list of Submission
-        See the module docstring: never blocks, one entry per student id, ambiguous ids
-        and unusable entries marked with a ``problem``.
-
-    Raises
-    ------
-    ValueError
-        If ``folder`` does not exist, is not a folder or cannot be listed.
-    """
-    folder = Path(folder)
-    try:
-        if not stat.S_ISDIR(os.stat(folder).st_mode):
-            raise ValueError(f"submissions folder {folder} does not exist (not a folder)")
-        with os.scandir(folder) as listing:
-            names = sorted(entry.name for entry in listing)
-    except FileNotFoundError:
-        raise ValueError(f"submissions folder {folder} does not exist") from None
-    except OSError as exc:
-        raise ValueError(f"submissions folder {folder} cannot be listed "
-                         f"({exc.strerror or type(exc).__name__})") from None
-    claims: dict[str, list[_Claim]] = {}
-    for name in names:
-        if name.startswith("."):
-            continue
-        try:
-            claim = _claim(folder, name)
-        except Exception as exc:  # an entry that vanished or cannot be looked at
-            why = exc.strerror if isinstance(exc, OSError) and exc.strerror else type(exc).__name__
-            student = display_name(name.removesuffix(".ipynb"))
-            claim = _Claim(student, display_name(name), [], f"the entry cannot be read ({why})")
-        if claim is not None:
-            claims.setdefault(claim.student, []).append(claim)
-    return sorted((_settled(folder, student, items) for student, items in claims.items()),
-                  key=lambda s: s.student)
-
-
 # --------------------------------------------------------------------------- reading bytes
 
-def _megabytes(size: int) -> str:
+def megabytes(size: int) -> str:
     return f"{size / 1024**2:.1f} MB"
 
 
 def _too_big(size: int | None, max_bytes: int) -> str:
-    shown = f"{_megabytes(size)}, " if size is not None else ""
-    return (f"the file is {shown}over the {_megabytes(max_bytes)} limit (clear the outputs "
+    shown = f"{megabytes(size)}, " if size is not None else ""
+    return (f"the file is {shown}over the {megabytes(max_bytes)} limit (clear the outputs "
             "before submitting)")
 
 
@@ -408,12 +140,12 @@ def _unreadable(exc: BaseException) -> str:
 _LINK = "the submission is a symbolic link, not a notebook file"
 
 
-def _read_bytes(path, max_bytes: int) -> tuple[bytes | None, str]:
+def read_capped(path, max_bytes: int) -> tuple[bytes | None, str]:
     """The bytes of the regular file ``path`` (at most ``max_bytes``), or ``None`` and why not.
 
     Never blocks: the type is checked with ``lstat`` before opening, the file is opened
-    with ``O_NOFOLLOW | O_NONBLOCK`` and checked again with ``fstat`` (it could have been
-    replaced in between).
+    with ``O_NOFOLLOW | O_NONBLOCK`` and its type and size are checked with ``fstat`` (it
+    could have been replaced in between); at most ``max_bytes + 1`` bytes are read.
     """
     try:
         info = os.lstat(path)
@@ -423,8 +155,6 @@ def _read_bytes(path, max_bytes: int) -> tuple[bytes | None, str]:
         return None, _LINK
     if not stat.S_ISREG(info.st_mode):
         return None, f"the submission is not a regular file ({_kind(info.st_mode)})"
-    if info.st_size > max_bytes:
-        return None, _too_big(info.st_size, max_bytes)
     flags = (os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOFOLLOW", 0)
              | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_CLOEXEC", 0))
     try:
@@ -472,7 +202,7 @@ def file_digest(path, max_bytes: int = MAX_BYTES) -> tuple[str, str]:
         Never raises and never blocks.
     """
     try:
-        raw, error = _read_bytes(path, int(max_bytes))
+        raw, error = read_capped(path, int(max_bytes))
     except Exception as exc:  # a path of the wrong type, say
         return "", _unreadable(exc)
     if raw is None:
@@ -481,15 +211,6 @@ def file_digest(path, max_bytes: int = MAX_BYTES) -> tuple[str, str]:
 
 
 # --------------------------------------------------------------------------- rebuilding
-
-def _encodable(text: str) -> str:
-    """``text`` with each lone surrogate replaced by U+FFFD (so it encodes as UTF-8)."""
-    try:
-        text.encode("utf-8")
-        return text
-    except UnicodeEncodeError:
-        return text.encode("utf-8", "surrogatepass").decode("utf-8", "replace")
-
 
 class _Repairs:
     """What was changed while rebuilding a notebook (for the intake's note)."""
@@ -540,33 +261,31 @@ def _bounded(value: dict, repairs: _Repairs) -> dict:
                 copy: object = {} if isinstance(item, dict) else []
                 stack.append((item, copy, depth + 1))
             elif isinstance(item, str):
-                copy = _encodable(item)
+                copy = encodable(item)
             elif isinstance(item, float) and not math.isfinite(item):
                 copy = None
             elif item is None or isinstance(item, (bool, int, float)):
                 copy = item
             else:  # not produced by json.loads; converted anyway
-                copy = _encodable(str(item))
+                copy = encodable(str(item))
             if isinstance(target, dict):
-                target[_encodable(str(key))] = copy
+                target[encodable(str(key))] = copy
             else:
                 target.append(copy)
     return root
 
 
 def _tags(value) -> list | None:
-    """``tags`` as the schema wants them (unique strings without commas), or None."""
+    """``tags`` as the schema wants them (unique strings without commas), or None.
+
+    Linear in the number of tags (a cell may hold tens of thousands).
+    """
     if isinstance(value, str):
         value = [value]
     if not isinstance(value, list):
         return None
-    tags: list[str] = []
-    for item in value:
-        if isinstance(item, str):
-            for tag in item.split(","):
-                if tag.strip() and tag not in tags:
-                    tags.append(tag)
-    return tags
+    return list(dict.fromkeys(tag for item in value if isinstance(item, str)
+                              for tag in item.split(",") if tag.strip()))
 
 
 def _cell_metadata(meta: dict, where: str, repairs: _Repairs) -> dict:
@@ -586,17 +305,16 @@ def _cell_metadata(meta: dict, where: str, repairs: _Repairs) -> dict:
 
 @functools.lru_cache(maxsize=None)
 def _checker(part: str):
-    """A fast validator of a part of the nbformat 4.5 schema.
+    """A compiled validator of a part of the nbformat 4.5 schema.
 
     ``part`` is ``"metadata"`` (the notebook's metadata) or a definition such as
-    ``"code_cell"``.
-
-    Calling it raises an exception when its argument does not match the part.
+    ``"code_cell"``. Calling it raises an exception when its argument does not match the
+    part. ``fastjsonschema`` is a dependency of nbformat itself.
     """
     import fastjsonschema
 
-    schema = json.loads((Path(nbformat.v4.__file__).parent / "nbformat.v4.5.schema.json")
-                        .read_text(encoding="utf-8"))
+    name = nbformat.v4.nbformat_schema[(4, 5)]
+    schema = json.loads((Path(nbformat.v4.__file__).parent / name).read_text(encoding="utf-8"))
     if part == "metadata":
         body = schema["properties"]["metadata"]
     else:
@@ -629,30 +347,28 @@ def _validated(nb: dict, repairs: _Repairs):
     then each cell, about 20 µs a cell); a part that fails has each metadata entry checked
     alone, and the refused ones are dropped. ``nbformat.validate`` then checks the whole.
     """
-    try:
-        meta_ok = _checker("metadata")
-        cell_ok = {kind: _checker(f"{kind}_cell") for kind in _CELL_KINDS}
-    except Exception:  # no fast validator: fall back to nbformat's own (slower)
-        def meta_ok(m):
-            nbformat.validate({**nb, "metadata": m, "cells": []})
-        cell_ok = {kind: functools.partial(nbformat.validate, ref=f"{kind}_cell", version=4,
-                                           version_minor=5) for kind in _CELL_KINDS}
+    meta_ok = _checker("metadata")
     try:
         meta_ok(nb["metadata"])
     except Exception:
         nb["metadata"] = _valid_metadata(nb["metadata"], meta_ok, "notebook", repairs)
     for index, cell in enumerate(nb["cells"]):
-        check = cell_ok[cell["cell_type"]]
+        check = _checker(f"{cell['cell_type']}_cell")
         try:
             check(cell)
-            continue
         except Exception:
-            pass
-        cell["metadata"] = _valid_metadata(cell["metadata"], lambda m: check({**cell, "metadata": m}),
-                                           f"cell {index + 1}", repairs)
+            cell["metadata"] = _valid_metadata(cell["metadata"],
+                                               lambda m: check({**cell, "metadata": m}),
+                                               f"cell {index + 1}", repairs)
     node = nbformat.from_dict(nb)
     nbformat.validate(node)  # the parts are the schema's: this passes (else an error row)
     return node
+
+
+def _check_cell_count(cells: list) -> None:
+    """Refuse a notebook of more than :data:`MAX_CELLS` cells (before any cell is built)."""
+    if len(cells) > MAX_CELLS:
+        raise ValueError(f"the notebook has {len(cells)} cells, over the limit of {MAX_CELLS}")
 
 
 def _rebuild(data: dict, repairs: _Repairs):
@@ -660,8 +376,7 @@ def _rebuild(data: dict, repairs: _Repairs):
     cells = data.get("cells")
     if not isinstance(cells, list):
         raise ValueError("not a notebook (no list of cells)")
-    if len(cells) > MAX_CELLS:
-        raise ValueError(f"the notebook has {len(cells)} cells, over the limit of {MAX_CELLS}")
+    _check_cell_count(cells)
     metadata = data.get("metadata")
     metadata = _bounded(metadata, repairs) if isinstance(metadata, dict) else {}
     built, used_ids = [], set()
@@ -678,7 +393,7 @@ def _rebuild(data: dict, repairs: _Repairs):
         meta = _bounded(meta, repairs) if isinstance(meta, dict) else {}
         new = {"cell_type": kind, "id": None,
                "metadata": _cell_metadata(meta, f"cell {index + 1}", repairs),
-               "source": _encodable(source)}
+               "source": encodable(source)}
         if kind == "code":
             new["outputs"] = []
             new["execution_count"] = None
@@ -698,6 +413,29 @@ def _rebuild(data: dict, repairs: _Repairs):
                       repairs)
 
 
+def _v3_cell(cell: dict, repairs: _Repairs) -> dict:
+    """The fields of a v3 cell that the upgrade reads, with bounded metadata and no outputs.
+
+    Only the metadata counts against the budget of :func:`_bounded`, as for a version-4
+    notebook (a source of many lines is not metadata). A source (``input``) that is not text
+    becomes ``None``, so that the rebuild refuses the cell.
+    """
+    kept = {}
+    for key in ("cell_type", "level", "collapsed", "language"):
+        if isinstance(cell.get(key), (str, int)):
+            kept[key] = cell[key]
+    for key in ("input", "source"):
+        if key in cell:
+            text = cell[key]
+            lines = isinstance(text, list) and all(isinstance(line, str) for line in text)
+            kept[key] = text if isinstance(text, str) or lines else None
+    meta = cell.get("metadata")
+    kept["metadata"] = _bounded(meta, repairs) if isinstance(meta, dict) else {}
+    if kept.get("cell_type") == "code":
+        kept["outputs"] = []
+    return kept
+
+
 def _upgraded_v3(data: dict, repairs: _Repairs) -> dict:
     """The version-4 form of decoded nbformat-3 JSON (outputs dropped first)."""
     worksheets = data.get("worksheets")
@@ -708,15 +446,8 @@ def _upgraded_v3(data: dict, repairs: _Repairs) -> dict:
         sheet_cells = sheet.get("cells") if isinstance(sheet, dict) else None
         if isinstance(sheet_cells, list):
             cells.extend(sheet_cells)
-    if len(cells) > MAX_CELLS:
-        raise ValueError(f"the notebook has {len(cells)} cells, over the limit of {MAX_CELLS}")
-    trimmed = []
-    for cell in cells:
-        if isinstance(cell, dict):
-            cell = _bounded({k: v for k, v in cell.items() if k != "outputs"}, repairs)
-            if cell.get("cell_type") == "code":
-                cell["outputs"] = []
-        trimmed.append(cell)
+    _check_cell_count(cells)
+    trimmed = [_v3_cell(cell, repairs) if isinstance(cell, dict) else cell for cell in cells]
     metadata = data.get("metadata")
     minor = data.get("nbformat_minor")
     v3 = {"nbformat": 3, "nbformat_minor": minor if type(minor) is int else 0,
@@ -740,6 +471,7 @@ def _notebook(data, repairs: _Repairs):
         raise ValueError(f"notebook format {major} is not supported (only 3 and 4)")
     if major == 3:
         data = _upgraded_v3(data, repairs)
+        repairs.budget = MAX_METADATA_ITEMS  # the rebuild bounds the (bounded) metadata again
     return _rebuild(data, repairs)
 
 
@@ -767,8 +499,6 @@ def _parsed(raw: bytes, session, digest: str) -> Intake:
         nb = _notebook(data, repairs)
     except ValueError as exc:
         return Intake(None, clean_text(exc, 300), digest=digest)
-    except RecursionError:
-        return Intake(None, "not a notebook (nested too deeply)", digest=digest)
     notes = [repairs.note()]
     course = nb.metadata.get("course")
     theirs = course.get("session") if isinstance(course, dict) else None
@@ -802,7 +532,7 @@ def read_submission(path, session, *, max_bytes: int = MAX_BYTES) -> Intake:
     """
     digest = ""
     try:
-        raw, error = _read_bytes(path, int(max_bytes))
+        raw, error = read_capped(path, int(max_bytes))
         if raw is None:
             return Intake(None, error)
         digest = hashlib.sha256(raw).hexdigest()

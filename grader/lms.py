@@ -106,6 +106,7 @@ student (each a problem). A zip download of more than ``Limits.max_members`` ent
 refused whole (``ValueError``); a folder source is listed up to that many entries, then a
 problem says the rest was not looked at. The entry count of every archive is read from its
 end record before the archive is parsed, so a huge central directory is never loaded.
+The reading itself (entries, names, times, capped reads) is :mod:`grader.lms_entries`.
 
 Names
 -----
@@ -145,14 +146,13 @@ import json
 import os
 import re
 import stat
-import struct
 import unicodedata
-import zipfile
-import zlib
 from pathlib import Path
 
-from grader.intake import MAX_BYTES, MAX_FOLDER_DEPTH, display_name, file_key
-from grader.text import clean_text
+from grader.intake import MAX_BYTES, display_name, file_key
+from grader.lms_entries import (_DRIVE, _Budget, _folder_items, _hidden, _is_notebook, _is_zip,
+                                _iso, _Item, _nfc, _open_zip, _order, _read_regular, _Refused,
+                                _zip_items)
 
 #: Version of the manifest layout.
 MANIFEST_SCHEMA = 1
@@ -173,7 +173,6 @@ _CANVAS_TEXT = re.compile(r"^(?:(?P<name>[^/]*?)(?P<late>_LATE)?_(?P<id>\d+)|(?P
 _CANVAS_COPY = re.compile(r"^(?P<stem>.*)-(?P<n>\d+)(?P<ext>\.[^.]*)$", re.S)
 _MOODLE_COPY = re.compile(r"^(?P<stem>.*) \((?P<n>\d+)\)(?P<ext>\.[^.]*)$", re.S)
 _PARTICIPANT = re.compile(r"^participant\s*(\d+)$", re.I)
-_DRIVE = re.compile(r"^[A-Za-z]:")
 _ID_HEADERS = {"id", "identifier", "participant", "user id", "userid", "student id", "canvas id"}
 _NAME_HEADERS = {"name", "full name", "fullname", "student", "student name", "display name"}
 _EMAIL_HEADERS = {"email", "email address", "e-mail", "mail"}
@@ -335,325 +334,6 @@ class Collection:
             if item.id == student_id:
                 return item
         raise KeyError(student_id)
-
-
-class _Refused(Exception):
-    """An entry or member that cannot be used; the message says why."""
-
-
-# --------------------------------------------------------------------------- names
-
-def _nfc(text: str) -> str:
-    return clean_text(unicodedata.normalize("NFC", text), None)
-
-
-def _extra_fields(info: zipfile.ZipInfo):
-    """Yield ``(tag, body)`` for each extra field of a zip member (malformed tails ignored)."""
-    extra = info.extra or b""
-    at = 0
-    while at + 4 <= len(extra):
-        tag, size = struct.unpack_from("<HH", extra, at)
-        yield tag, extra[at + 4:at + 4 + size]
-        at += 4 + size
-
-
-def _unicode_path_extra(info: zipfile.ZipInfo, raw: bytes) -> str | None:
-    """The Info-ZIP Unicode path (extra field 0x7075) of ``info``, if valid for ``raw``."""
-    for tag, body in _extra_fields(info):
-        if tag == 0x7075 and len(body) >= 5 and body[0] == 1:
-            if struct.unpack_from("<I", body, 1)[0] == zlib.crc32(raw):
-                try:
-                    return body[5:].decode("utf-8")
-                except UnicodeDecodeError:
-                    return None
-    return None
-
-
-def _member_name(info: zipfile.ZipInfo) -> str:
-    """The decoded name of a zip member (see the module docstring, *Names*)."""
-    name = info.filename
-    if not info.flag_bits & 0x800:
-        try:
-            raw = name.encode("cp437")
-        except UnicodeEncodeError:  # decoded with another metadata encoding: keep it
-            raw = None
-        if raw is not None:
-            unicode_path = _unicode_path_extra(info, raw)
-            if unicode_path is not None:
-                name = unicode_path
-            else:
-                try:
-                    name = raw.decode("utf-8")
-                except UnicodeDecodeError:
-                    name = raw.decode("cp437")
-    return _nfc(name)
-
-
-def _split(name: str) -> tuple[list[str], str]:
-    """The components of an entry name and "" if it is safe, else ``([], why not)``."""
-    name = name.replace("\\", "/")
-    if name.startswith("/") or _DRIVE.match(name):
-        return [], "an absolute path, refused (nothing is extracted outside the folder)"
-    parts = [p for p in name.split("/") if p not in ("", ".")]
-    if ".." in parts:
-        return [], "a path with '..', refused (nothing is extracted outside the folder)"
-    return parts, ""
-
-
-def _hidden(parts) -> bool:
-    return any(p.startswith(".") or p == "__MACOSX" for p in parts)
-
-
-def _is_notebook(name: str) -> bool:
-    return name.lower().endswith(".ipynb")
-
-
-def _is_zip(name: str) -> bool:
-    return name.lower().endswith(".zip")
-
-
-def _megabytes(size: int) -> str:
-    return f"{size / 1024**2:.1f} MB"
-
-
-# --------------------------------------------------------------------------- times
-
-def _zip_time(info: zipfile.ZipInfo) -> dt.datetime | None:
-    """The entry's time: the extended time stamp (UTC) if present, else the naive DOS time."""
-    for tag, body in _extra_fields(info):
-        if tag == 0x5455 and len(body) >= 5 and body[0] & 1:
-            seconds = struct.unpack_from("<i", body, 1)[0]
-            try:
-                return dt.datetime.fromtimestamp(seconds, dt.timezone.utc)
-            except (OverflowError, OSError, ValueError):
-                break
-    try:
-        return dt.datetime(*info.date_time)
-    except (TypeError, ValueError):
-        return None
-
-
-def _iso(moment: dt.datetime | None) -> str:
-    return "" if moment is None else moment.isoformat(timespec="seconds")
-
-
-def _order(moment: dt.datetime | None) -> float:
-    """A number ordering times (a naive time is read as UTC, for ordering only)."""
-    if moment is None:
-        return float("-inf")
-    if moment.tzinfo is None:
-        moment = moment.replace(tzinfo=dt.timezone.utc)
-    return moment.timestamp()
-
-
-# --------------------------------------------------------------------------- items
-
-@dataclasses.dataclass
-class _Budget:
-    """What one student may still cost (members of nested zips, bytes read)."""
-
-    members: int
-    bytes: int
-
-
-@dataclasses.dataclass
-class _Item:
-    """A file of the download: its decoded path, its size, its time and how to read it."""
-
-    parts: list
-    label: str
-    size: int
-    time: dt.datetime | None
-    archive: object = None   # a zipfile.ZipFile, or None for a file of a folder source
-    info: object = None      # the zipfile.ZipInfo, or the pathlib.Path of the file
-    depth: int = 0
-    top: str = ""            # the first component of the name as stored (before decoding)
-
-    @property
-    def name(self) -> str:
-        return self.parts[-1] if self.parts else ""
-
-    def read(self, cap: int, budget: _Budget) -> bytes:
-        """The bytes, at most ``cap`` and within ``budget``; ``_Refused`` otherwise."""
-        cap = min(cap, budget.bytes)
-        if self.size > cap:
-            raise _Refused(f"it would inflate to {_megabytes(self.size)}, over the "
-                           f"{_megabytes(cap)} limit")
-        if self.archive is None:
-            data = _read_regular(self.info, cap)
-        else:
-            try:
-                with self.archive.open(self.info) as handle:
-                    data = handle.read(cap + 1)
-            except RuntimeError as exc:  # encrypted
-                raise _Refused(f"it cannot be read ({clean_text(exc, 120)})") from None
-            except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError,
-                    NotImplementedError) as exc:
-                raise _Refused(f"it cannot be read, the zip is damaged ({type(exc).__name__}: "
-                               f"{clean_text(exc, 120)})") from None
-        if len(data) > cap:
-            raise _Refused(f"it inflates past the {_megabytes(cap)} limit")
-        budget.bytes -= len(data)
-        return data
-
-
-def _read_regular(path: Path, cap: int) -> bytes:
-    """The bytes of the regular file ``path`` (never following a link, never blocking)."""
-    flags = (os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOFOLLOW", 0)
-             | getattr(os, "O_CLOEXEC", 0))
-    try:
-        fd = os.open(path, flags)
-    except OSError as exc:
-        raise _Refused(f"it cannot be read ({exc.strerror or type(exc).__name__})") from None
-    try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
-            raise _Refused("it is not a regular file")
-        chunks, total = [], 0
-        while total <= cap:
-            chunk = os.read(fd, min(1 << 20, cap + 1 - total))
-            if not chunk:
-                break
-            chunks.append(chunk)
-            total += len(chunk)
-        return b"".join(chunks)
-    except OSError as exc:
-        raise _Refused(f"it cannot be read ({exc.strerror or type(exc).__name__})") from None
-    finally:
-        os.close(fd)
-
-
-def _entry_count(tail: bytes) -> int | None:
-    """The entry count of a zip from its last bytes (end records), or None if not found."""
-    at = tail.rfind(b"PK\x05\x06")
-    if at < 0 or at + 22 > len(tail):
-        return None
-    count = struct.unpack_from("<H", tail, at + 10)[0]
-    if count == 0xFFFF:
-        locator = tail.rfind(b"PK\x06\x06", 0, at)
-        if locator >= 0 and locator + 40 <= len(tail):
-            return struct.unpack_from("<Q", tail, locator + 32)[0]
-    return count
-
-
-def _zip_items(archive: zipfile.ZipFile, prefix: str, depth: int, refused: list,
-               skipped: list) -> list[_Item]:
-    """The regular-file members of ``archive`` as items; refusals and skips appended."""
-    items = []
-    for info in archive.infolist():
-        name = _member_name(info)
-        label = prefix + name
-        if info.is_dir():
-            continue
-        parts, unsafe = _split(name)
-        if unsafe:
-            refused.append((label, unsafe))
-            continue
-        if not parts:
-            continue
-        mode = info.external_attr >> 16
-        kind = stat.S_IFMT(mode)
-        if kind == stat.S_IFLNK:
-            refused.append((label, "a symbolic link, refused"))
-            continue
-        if kind not in (0, stat.S_IFREG):
-            refused.append((label, "not a regular file, refused"))
-            continue
-        if _hidden(parts):
-            skipped.append((label, "hidden or system entry"))
-            continue
-        if info.flag_bits & 0x1:
-            refused.append((label, "an encrypted entry, refused"))
-            continue
-        top = info.filename.replace("\\", "/").lstrip("/").split("/")[0]
-        items.append(_Item(parts, label, info.file_size, _zip_time(info), archive, info, depth,
-                           top + ("/" if len(parts) > 1 else "")))
-    return items
-
-
-def _open_zip(data_or_path, limit: int, what: str) -> zipfile.ZipFile:
-    """A ZipFile over bytes or a path, after checking its entry count; ``_Refused`` if not."""
-    try:
-        if isinstance(data_or_path, (bytes, bytearray)):
-            tail = bytes(data_or_path[-(65557 + 56):])
-            handle = io.BytesIO(data_or_path)
-        else:
-            with open(data_or_path, "rb") as raw:
-                raw.seek(0, os.SEEK_END)
-                size = raw.tell()
-                raw.seek(max(0, size - 65557 - 56))
-                tail = raw.read()
-            handle = data_or_path
-        count = _entry_count(tail)
-        if count is None:
-            raise _Refused(f"{what} is not a zip file")
-        if count > limit:
-            raise _Refused(f"{what} has {count} entries, over the limit of {limit}")
-        return zipfile.ZipFile(handle)
-    except _Refused:
-        raise
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, NotImplementedError,
-            struct.error) as exc:
-        raise _Refused(f"{what} cannot be read as a zip ({type(exc).__name__})") from None
-
-
-def _folder_items(folder: Path, limits: Limits, exclude: Path, refused: list,
-                  skipped: list) -> list[_Item]:
-    """The regular files under ``folder`` as items (bounded walk, links not followed)."""
-    items: list[_Item] = []
-    seen = 0
-    stack = [(folder, [], [], "")]
-    excluded = _identity(exclude) if exclude is not None else None
-    while stack:
-        here, parts, labels, top = stack.pop()
-        try:
-            with os.scandir(here) as listing:
-                entries = sorted(listing, key=lambda e: e.name)
-        except OSError as exc:
-            refused.append(("/".join(labels) + "/", f"the folder cannot be listed "
-                            f"({exc.strerror or type(exc).__name__})"))
-            continue
-        for entry in entries:
-            seen += 1
-            if seen > limits.max_members:
-                refused.append((str(folder), f"over {limits.max_members} entries: the rest "
-                                "was not looked at"))
-                return items
-            shown = display_name(entry.name)
-            label = "/".join(labels + [shown])
-            try:
-                info = entry.stat(follow_symlinks=False)
-            except OSError:
-                refused.append((label, "the entry cannot be looked at"))
-                continue
-            if entry.name.startswith(".") or entry.name == "__MACOSX":
-                skipped.append((label, "hidden or system entry"))
-                continue
-            if stat.S_ISLNK(info.st_mode):
-                refused.append((label, "a symbolic link, refused"))
-            elif stat.S_ISDIR(info.st_mode):
-                if excluded is not None and _identity(entry.path) == excluded:
-                    continue
-                if len(parts) >= MAX_FOLDER_DEPTH + 1:
-                    refused.append((label + "/", f"more than {MAX_FOLDER_DEPTH + 1} folders "
-                                    "deep: not looked at"))
-                else:
-                    stack.append((Path(entry.path), parts + [shown], labels + [shown],
-                                  top or repr(entry.name)[1:-1] + "/"))
-            elif stat.S_ISREG(info.st_mode):
-                moment = dt.datetime.fromtimestamp(info.st_mtime, dt.timezone.utc).replace(microsecond=0)
-                items.append(_Item(parts + [shown], label, info.st_size, moment, None,
-                                   Path(entry.path), 0, top or repr(entry.name)[1:-1]))
-            else:
-                refused.append((label, "not a regular file, refused"))
-    return items
-
-
-def _identity(path) -> tuple | None:
-    try:
-        info = os.stat(path)
-    except OSError:
-        return None
-    return info.st_dev, info.st_ino
 
 
 # --------------------------------------------------------------------------- layouts
@@ -829,7 +509,7 @@ def _tier(name: str, expected: str | None, layout: str) -> tuple[int, int]:
         return 0, copy
     if moodle and moodle["stem"] + moodle["ext"] == want:
         return 0, copy
-    return 2, copy
+    return 1, copy
 
 
 def _candidates(claim: _Claim, expected: str | None, limits: Limits, budget: _Budget,
@@ -989,7 +669,7 @@ def read_roster(roster) -> tuple[dict, list]:
     try:
         raw = _read_regular(path, 50 * 1024**2)
     except _Refused as exc:
-        raise ValueError(f"roster {path} cannot be read ({exc})") from None
+        raise ValueError(f"roster {path}: {exc}") from None
     for codec in ("utf-8-sig", "cp1252", "latin-1"):
         try:
             text = raw.decode(codec)
@@ -1064,12 +744,18 @@ def _write_if_changed(path: Path, data: bytes) -> bool:
             return False
     except OSError:
         pass
+    # bytes, not text: grader.report.write_atomically writes text, and a notebook that is
+    # not valid UTF-8 must reach the batch (which hashes and reports it) unchanged
     temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(temporary, "wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(temporary, path)
+    try:
+        with open(temporary, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
     return True
 
 
@@ -1141,7 +827,7 @@ def _source_items(source: Path, dest: Path, limits: Limits, refused: list, skipp
             os.listdir(source)
         except OSError as exc:
             raise ValueError(f"source folder {source} cannot be listed ({exc.strerror})") from None
-        return _folder_items(source, limits, dest, refused, skipped), None
+        return _folder_items(source, limits.max_members, dest, refused, skipped), None
     if not stat.S_ISREG(info.st_mode):
         raise ValueError(f"source {source} is neither a folder nor a zip file")
     try:

@@ -31,6 +31,7 @@ import io
 import math
 import os
 import tempfile
+from collections import Counter
 from pathlib import Path
 
 from grader.intake import file_key
@@ -156,7 +157,7 @@ def _canonical(session, results) -> list[dict]:
     return [canonical_row(session, row) for row in (results or [])]
 
 
-def _cell(text) -> str:
+def csv_cell(text) -> str:
     """A CSV cell a spreadsheet will not read as a formula (and holding no control character)."""
     text = _text(text)
     return "'" + text if text.startswith(_CSV_FORMULA) else text
@@ -167,11 +168,11 @@ def grades_csv(session, results: list[dict]) -> str:
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
     ids = list(session.ids)
-    writer.writerow([_cell(x) for x in ["student", *ids, "total", "max", "status", "message"]])
+    writer.writerow([csv_cell(x) for x in ["student", *ids, "total", "max", "status", "message"]])
     for row in sorted(_canonical(session, results), key=lambda r: (r["student"], r["key"])):
         points = [format_points(row["questions"][q]["points"]) for q in ids]
-        writer.writerow([_cell(row["student"]), *points, format_points(row["total"]),
-                         format_points(row["max"]), _cell(row["status"]), _cell(row["message"])])
+        writer.writerow([csv_cell(row["student"]), *points, format_points(row["total"]),
+                         format_points(row["max"]), csv_cell(row["status"]), csv_cell(row["message"])])
     return buffer.getvalue()
 
 
@@ -189,7 +190,7 @@ def _page(title: str, body: str) -> str:
             f"<body>\n{body}\n</body></html>\n")
 
 
-def _esc(text, max_length: int | None = MAX_MESSAGE) -> str:
+def html_text(text, max_length: int | None = MAX_MESSAGE) -> str:
     """Cleaned (:func:`grader.text.clean_text`), then HTML-escaped text."""
     return html.escape(_text(text, max_length))
 
@@ -200,19 +201,19 @@ def feedback_html(session, row: dict) -> str:
     title = (f"Session {_text(session.session_id)} ({_text(session.name)}): "
              f"feedback for {row['student']}")
     status = STATUS_WORDS.get(row["status"], row["status"])
-    lines = [f"<h1>{_esc(title, None)}</h1>",
+    lines = [f"<h1>{html_text(title, None)}</h1>",
              f"<p><strong>Total: {format_points(row['total'])} / {format_points(row['max'])}</strong>"
-             f" &mdash; {_esc(status)}.</p>"]
+             f" &mdash; {html_text(status)}.</p>"]
     if row["message"]:
-        lines.append(f"<p>{_esc(row['message'])}</p>")
+        lines.append(f"<p>{html_text(row['message'])}</p>")
     lines.append("<table><tr><th>Question</th><th>Points</th><th>Comment</th></tr>")
     for question in session.questions:
         item = row["questions"][question.id]
         got, full = item["points"], _number(question.points)
         css = "full" if got >= full else ("none" if got <= 0 else "part")
-        lines.append(f'<tr class="{css}"><td>{_esc(question.id)}</td>'
+        lines.append(f'<tr class="{css}"><td>{html_text(question.id)}</td>'
                      f'<td class="n">{format_points(got)} / {format_points(full)}</td>'
-                     f"<td>{_esc(item['message'])}</td></tr>")
+                     f"<td>{html_text(item['message'])}</td></tr>")
     lines.append("</table>")
     return _page(title, "\n".join(lines))
 
@@ -261,18 +262,17 @@ def summary_html(session, results: list[dict]) -> str:
     rows = _canonical(session, results)
     histogram, success = _charts(session, rows)
     graded = [r for r in rows if r["status"] != "invalid"]
-    counts: dict[str, int] = {s: 0 for s in STATUS_WORDS}
-    for r in rows:
-        counts[r["status"]] = counts.get(r["status"], 0) + 1
-    lines = [f"<h1>Session {_esc(session.session_id)} ({_esc(session.name)}): summary</h1>",
-             "<p>" + ", ".join(f"{n} {_esc(s or 'without status', 40)}" for s, n in counts.items() if n)
+    # the known statuses in their usual order, then any other
+    counts = {**dict.fromkeys(STATUS_WORDS, 0), **Counter(r["status"] for r in rows)}
+    lines = [f"<h1>Session {html_text(session.session_id)} ({html_text(session.name)}): summary</h1>",
+             "<p>" + ", ".join(f"{n} {html_text(s or 'without status', 40)}" for s, n in counts.items() if n)
              + "</p>",
              f'<img alt="histogram of totals" src="data:image/png;base64,{histogram}">',
              f'<img alt="success rate per question" src="data:image/png;base64,{success}">',
              "<table><tr><th>Question</th><th>Points</th><th>Full points</th><th>Mean</th></tr>"]
     for question in session.questions:
         mean = (sum(r["questions"][question.id]["points"] for r in graded) / len(graded)) if graded else 0.0
-        lines.append(f"<tr><td>{_esc(question.id)}</td><td class='n'>{format_points(question.points)}</td>"
+        lines.append(f"<tr><td>{html_text(question.id)}</td><td class='n'>{format_points(question.points)}</td>"
                      f"<td class='n'>{100 * _success_rate(question.id, graded):.0f}%</td>"
                      f"<td class='n'>{format_points(mean)}</td></tr>")
     lines.append("</table>")

@@ -69,8 +69,6 @@ import functools
 import os
 import resource
 import secrets
-import shutil
-import signal
 import stat
 import subprocess
 import sys
@@ -80,6 +78,7 @@ import warnings
 from pathlib import Path
 
 from grader import watch
+from grader.files import remove_tree
 
 #: The bubblewrap binary.
 BWRAP = "/usr/bin/bwrap"
@@ -330,36 +329,46 @@ def kit_copy() -> str:
     os.chmod(build, 0o755)
     try:
         os.rename(build, target)
+        return target
     except OSError:
         pass  # another grader made it first, or the name is taken
-    if _trusted_folder(target) and not os.path.exists(build):
+    if _trusted_folder(target):
+        _remove_quietly(build)
         return target
-    if os.path.exists(build):
-        if _trusted_folder(target):
-            shutil.rmtree(build, ignore_errors=True)
-            return target
-        atexit.register(shutil.rmtree, build, True)
-        return build
-    return target
+    atexit.register(_remove_quietly, build)
+    return build
 
 
 #: Age in seconds after which an unused kit copy of another content is removed.
 _KIT_MAX_AGE = 24 * 3600
 
 
+def _remove_quietly(path: str) -> None:
+    try:
+        remove_tree(path)
+    except OSError:
+        pass
+
+
+def _sweep(base: str, prefix: str, stale) -> None:
+    """Remove the folders ``base/<prefix>*`` that are the grader's own (writable by nobody
+    else, see :func:`_trusted_folder`) and for which ``stale(path)`` holds."""
+    try:
+        entries = [e.path for e in os.scandir(base) if e.name.startswith(prefix)]
+    except OSError:
+        return
+    for path in entries:
+        try:
+            if _trusted_folder(path) and stale(path):
+                remove_tree(path)
+        except OSError:
+            continue
+
+
 def _sweep_old_kits(base: str) -> None:
     """Remove the grader's kit copies older than :data:`_KIT_MAX_AGE` (older sources)."""
     now = time.time()
-    try:
-        entries = [e for e in os.scandir(base) if e.name.startswith("gk-kit-")]
-    except OSError:
-        return
-    for entry in entries:
-        try:
-            if _trusted_folder(entry.path) and now - entry.stat().st_mtime > _KIT_MAX_AGE:
-                shutil.rmtree(entry.path, ignore_errors=True)
-        except OSError:
-            continue
+    _sweep(base, "gk-kit-", lambda path: now - os.stat(path).st_mtime > _KIT_MAX_AGE)
 
 
 def _inside(path: str, folder: str) -> bool:
@@ -394,18 +403,11 @@ def _make_user_namespace() -> int:
 
 def _sweep_stale_links(base: str) -> None:
     """Remove the link folders of jails whose grader was killed (their work folder is gone)."""
-    try:
-        entries = [e for e in os.scandir(base) if e.name.startswith("gk-")]
-    except OSError:
-        return
-    for entry in entries:
-        try:
-            link = os.path.join(entry.path, "w")
-            if (entry.is_dir(follow_symlinks=False) and entry.stat().st_uid == os.geteuid()
-                    and os.path.islink(link) and not os.path.exists(link)):
-                shutil.rmtree(entry.path, ignore_errors=True)
-        except OSError:
-            continue
+    def stale(path):
+        link = os.path.join(path, "w")
+        return os.path.islink(link) and not os.path.exists(link)
+
+    _sweep(base, "gk-", stale)
 
 
 class Jail:
@@ -461,13 +463,11 @@ class Jail:
         if not self.workdir.is_dir():
             raise ValueError(f"work folder {self.workdir} does not exist")
         self.token = secrets.token_hex(16)
-        self._violation: str | None = None
-        self._peak_memory: int | None = None
-        self._peak_disk = 0
+        self._find = watch.Finder(self._token_entry())
         self._userns_fd: int | None = None
         self._group = None
         self._watchdog = None
-        self._closing = self._closed = False
+        self._closed = False
         self._drop_privileges = False
         base = "/tmp" if os.access("/tmp", os.W_OK) else tempfile.gettempdir()
         _sweep_stale_links(base)
@@ -481,9 +481,8 @@ class Jail:
                 os.chown(self.workdir, HOST_UID_FOR_ROOT, HOST_UID_FOR_ROOT)
             self._group = _make_group(limits)
             self.mechanism = f"cgroup v{self._group.version}" if self._group else "watchdog"
-            self._watchdog = watch.Watchdog(self._token_entry(), str(self.workdir),
-                                            limits.memory, limits.disk, self._group,
-                                            self._kill_all)
+            self._watchdog = watch.Watchdog(self._find, str(self.workdir), limits.memory,
+                                            limits.disk, self._group, self._kill_all)
             self._watchdog.start()
         except BaseException:
             self.close()
@@ -498,27 +497,24 @@ class Jail:
         now is killed and the reason returned.
         """
         watchdog = self._watchdog
-        if self._closed or watchdog is None:
-            return self._violation
-        if self._closing:
-            return watchdog.violation
-        try:
-            watchdog.check()
-        except Exception:  # a failed measurement leaves the polls' verdict
-            pass
+        if watchdog is None:
+            return None
+        if not self._closed:
+            try:
+                watchdog.check()
+            except Exception:  # a failed measurement leaves the polls' verdict
+                pass
         return watchdog.violation
 
     @property
     def peak_memory(self) -> int | None:
         """Most memory measured so far, in bytes (see the class docstring)."""
-        watchdog = self._watchdog
-        return self._peak_memory if self._closed or watchdog is None else watchdog.peak_memory
+        return None if self._watchdog is None else self._watchdog.peak_memory
 
     @property
     def peak_disk(self) -> int:
         """Largest work folder size measured so far, in bytes (see the class docstring)."""
-        watchdog = self._watchdog
-        return self._peak_disk if self._closed or watchdog is None else watchdog.peak_disk
+        return 0 if self._watchdog is None else self._watchdog.peak_disk
 
     def _token_entry(self) -> bytes:
         return f"{TOKEN_VARIABLE}={self.token}".encode()
@@ -530,45 +526,37 @@ class Jail:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _kill_all(self, pids=None) -> None:
-        """SIGKILL every process of the jail: its control group's, those carrying the token
-        and their descendants (``pids``: those already found)."""
+    def _kill_all(self) -> None:
+        """SIGKILL every process of the jail: its control group's, then those the finder
+        the watchdog uses finds (carrying the token, or descendants), until none is left."""
         if self._group is not None:
             self._group.kill()
-        for pid in set(pids or ()) | watch.jail_processes(self._token_entry()):
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except OSError:
-                pass
-        kill_tagged(self.token)
+        watch.kill_found(self._find)
 
     def close(self) -> None:
         """Stop the watchdog (measuring one last time), kill every process of the jail,
-        remove its control group, close the namespace descriptor and remove the link."""
-        if self._closing:
+        remove its control group, close the namespace descriptor and remove the link.
+
+        Afterwards :attr:`violation` and the peaks are final."""
+        if self._closed:
             return
-        self._closing = True
+        self._closed = True
         watchdog = self._watchdog
-        if watchdog is not None:
-            watchdog.stop()
-            try:
-                watchdog.check()
-            except Exception:
-                pass
         try:
+            if watchdog is not None:
+                watchdog.stop()
+                try:
+                    watchdog.check()
+                except Exception:
+                    pass
             self._kill_all()
         finally:
-            if watchdog is not None:
-                self._violation = watchdog.violation
-                self._peak_memory = watchdog.peak_memory
-                self._peak_disk = watchdog.peak_disk
-            self._closed = True
             if self._group is not None:
                 self._group.remove()
             if self._userns_fd is not None:
                 os.close(self._userns_fd)
                 self._userns_fd = None
-            shutil.rmtree(self._link_dir, ignore_errors=True)
+            _remove_quietly(self._link_dir)
 
     # -- launch ------------------------------------------------------------------------
     def grant(self, path) -> None:
@@ -730,29 +718,9 @@ def _thread_variables() -> dict[str, str]:
 # --------------------------------------------------------------------------- processes
 
 def kill_tagged(token: str) -> int:
-    """SIGKILL every process whose environment carries ``token``; return how many.
-
-    Scans ``/proc`` until a pass finds none (a process may fork while being killed).
-    """
-    needle = f"{TOKEN_VARIABLE}={token}".encode()
-    killed = 0
-    for _ in range(100):
-        found = 0
-        for entry in os.scandir("/proc"):
-            if not entry.name.isdigit() or int(entry.name) == os.getpid():
-                continue
-            try:
-                with open(f"/proc/{entry.name}/environ", "rb") as handle:
-                    if needle not in handle.read().split(b"\0"):
-                        continue
-                os.kill(int(entry.name), signal.SIGKILL)
-                found += 1
-            except (OSError, ValueError):
-                continue
-        killed += found
-        if not found:
-            break
-    return killed
+    """SIGKILL every process whose environment carries ``token``, and their descendants;
+    return how many (:func:`grader.watch.kill_found`, until a pass finds none)."""
+    return watch.kill_found(watch.Finder(f"{TOKEN_VARIABLE}={token}".encode()))
 
 
 # --------------------------------------------------------------------------- levels

@@ -3,11 +3,11 @@
 The setup cell of a student notebook builds the checker from the notebook's public specs,
 written there as one compressed line (:func:`encode_specs`), and its own namespace::
 
-    check = load_checker(globals(), "<the encoded specs>")
+    check = make_checker("<the encoded specs>", globals())
     check("q1")      # True when the public checks of q1 pass; prints why or why not
     check()          # every question
 
-``make_checker(SPECS, globals())`` does the same from the list of specs.
+``make_checker(SPECS, globals())`` does the same from the list of specs itself.
 
 A spec is ``{"id", "kind", "name", "points", "tolerance", "public"}`` where ``public``
 may give the expected ``type``, ``shape`` (``None`` for any length), ``range``
@@ -268,8 +268,3 @@ def make_checker(specs, namespace) -> Checker:
     if isinstance(specs, str):
         specs = decode_specs(specs)
     return Checker(specs, namespace)
-
-
-def load_checker(namespace, encoded: str) -> Checker:
-    """``check`` for the setup cell: the specs encoded by :func:`encode_specs`, the notebook's globals."""
-    return make_checker(decode_specs(encoded), namespace)

@@ -404,40 +404,35 @@ def template_sources(session) -> list[str]:
     """
     import textwrap
 
-    from grader.authoring import BEGIN_MARKER, END_MARKER
-
     sources = [source for _, source in code_cells(session.notebook)]
+    parts = [_solution_parts(source) for source in sources]
     try:
         from grader.assign import student_notebook
 
-        sources += [source for _, source in code_cells(student_notebook(session))]
+        given = [source for _, source in code_cells(student_notebook(session))]
     except Exception:  # a source the student version cannot be made of: strip the blocks
-        sources += [_without_blocks(s) for s in list(sources)]
-    for source in list(sources):
-        inside, block = False, []
-        for line in source.split("\n"):
-            if line.strip() == BEGIN_MARKER:
-                inside, block = True, []
-            elif line.strip() == END_MARKER and inside:
-                inside = False
-                sources.append(textwrap.dedent("\n".join(block)))
-            elif inside:
-                block.append(line)
-    return sources
+        given = [outside for outside, _ in parts]
+    return sources + given + [textwrap.dedent(block) for _, blocks in parts for block in blocks]
 
 
-def _without_blocks(source: str) -> str:
+def _solution_parts(source: str) -> tuple[str, list[str]]:
+    """A cell's source without its solution blocks, and each block (markers left out)."""
     from grader.authoring import BEGIN_MARKER, END_MARKER
 
-    kept, inside = [], False
+    outside, blocks, block = [], [], None
     for line in source.split("\n"):
-        if line.strip() == BEGIN_MARKER:
-            inside = True
-        elif line.strip() == END_MARKER:
-            inside = False
-        elif not inside:
-            kept.append(line)
-    return "\n".join(kept)
+        text = line.strip()
+        if text == BEGIN_MARKER:
+            block = []
+        elif text == END_MARKER:
+            if block is not None:
+                blocks.append("\n".join(block))
+            block = None
+        elif block is not None:
+            block.append(line)
+        else:
+            outside.append(line)
+    return "\n".join(outside), blocks
 
 
 @dataclasses.dataclass(frozen=True)
@@ -582,11 +577,11 @@ def compare(session, submissions: Mapping, *, top: int | None = 50, k: int = DEF
     by_student = _split_rows(row_student[counted_rows], row_hash[counted_rows],
                              row_cell[counted_rows], keep_weight[at[counted_rows]], len(students))
     result = []
-    for at in order.tolist():
-        a, b = int(first[at]), int(second[at])
+    for pick in order.tolist():
+        a, b = int(first[pick]), int(second[pick])
         matches = _cell_matches(by_student[a], by_student[b], cell_index, cell_source,
                                 max(1.0, min_size / 4))
-        result.append(Pair(students[a], students[b], float(score[at]), int(count[at]),
+        result.append(Pair(students[a], students[b], float(score[pick]), int(count[pick]),
                            (int(sizes[a]), int(sizes[b])), matches))
     return result
 
@@ -735,7 +730,10 @@ _POLICY = "default-src 'none'; style-src 'unsafe-inline'"
 
 
 def _esc(text, max_length: int | None = 200) -> str:
-    return html.escape(clean_text("" if text is None else text, max_length), quote=True)
+    """Cleaned and HTML-escaped text (:mod:`grader.report`'s), ids cut at 200 characters."""
+    from grader.report import html_text as escape  # imported late: it brings nbformat in
+
+    return escape(text, max_length)
 
 
 def _code(source: str) -> str:
@@ -809,7 +807,11 @@ def similarity_html(session, pairs: list[Pair], *, compared: int = 0,
 
 
 def read_folder(session, folder) -> tuple[dict, dict]:
-    """Read a submissions folder with :mod:`grader.intake`.
+    """Read a submissions folder as the batch does (:func:`grader.batch.submissions_of`).
+
+    A folder :func:`grader.lms.collect` wrote is read through its manifest, so the students
+    are named by their LMS ids, as in the grades; any other folder as
+    :func:`grader.intake.find_submissions` finds it.
 
     Returns
     -------
@@ -817,10 +819,11 @@ def read_folder(session, folder) -> tuple[dict, dict]:
         Student id to notebook for the readable submissions, and student id to the reason
         for the others. ``ValueError`` if the folder itself cannot be listed.
     """
-    from grader.intake import find_submissions, read_submission
+    from grader.batch import submissions_of
+    from grader.intake import read_submission
 
     notebooks, skipped = {}, {}
-    for entry in find_submissions(folder):
+    for entry in submissions_of(folder):
         if entry.path is None:
             skipped[entry.student] = entry.problem or "no notebook"
             continue

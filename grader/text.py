@@ -7,7 +7,8 @@ other control characters, bidirectional overrides (which make a terminal or a br
 the text in another order than it is stored), lone surrogates (which no UTF-8 file can
 hold), or be very long. :func:`clean_text` turns any of it into printable, encodable text;
 :func:`clean_tree` applies it to every string of a JSON-like value (a result row), keys
-included.
+included. :func:`encodable` only replaces lone surrogates, for text kept otherwise as it is
+(the sources of a notebook).
 
 Guarantees of :func:`clean_text`, for any input whatsoever (it never raises):
 
@@ -34,6 +35,7 @@ _BAD_CATEGORIES = frozenset({"Cc", "Cf", "Cs", "Zl", "Zp"})
 # The ASCII part: C0 controls and DEL (the rest of the check needs the Unicode tables).
 _ASCII_UNSAFE = re.compile("[\x00-\x1f\x7f]")
 _SPACES = re.compile("\r\n|[\t\n\r\x0b\x0c\x85\u2028\u2029]")
+_SURROGATE = re.compile("[\ud800-\udfff]")
 
 
 def _is_unsafe(char: str) -> bool:
@@ -76,8 +78,7 @@ def clean_text(text, max_length: int | None = MAX_TEXT) -> str:
     limit = None if max_length is None else max(0, int(max_length))
     if limit is not None and len(text) > 2 * limit + 8:
         text = text[:2 * limit + 8]  # cheap first cut; NFC may change the length a little
-    if _has_surrogate(text):
-        text = text.encode("utf-8", "surrogatepass").decode("utf-8", "replace").replace("\ufffd", "?")
+    text = encodable(text, "?")
     text = unicodedata.normalize("NFC", text)
     text = _SPACES.sub(" ", text)
     if text.isascii():
@@ -89,12 +90,17 @@ def clean_text(text, max_length: int | None = MAX_TEXT) -> str:
     return text
 
 
-def _has_surrogate(text: str) -> bool:
+def encodable(text: str, replacement: str = "\ufffd") -> str:
+    """``text`` with each lone surrogate replaced by ``replacement``, so it encodes as UTF-8.
+
+    Every other character, a genuine U+FFFD included, is kept; text without surrogates is
+    returned as it is.
+    """
     try:
         text.encode("utf-8")
+        return text
     except UnicodeEncodeError:
-        return True
-    return False
+        return _SURROGATE.sub(replacement, text)
 
 
 def clean_tree(value, max_length: int | None = MAX_TEXT, *, _depth: int = 0):

@@ -36,6 +36,8 @@ reclaimable.
 from __future__ import annotations
 
 import os
+import re
+import signal
 import stat
 import threading
 import time
@@ -65,7 +67,10 @@ def disk_violation(limit: int) -> str:
 # --------------------------------------------------------------------------- processes
 
 def _table() -> dict[int, tuple[int, bytes]]:
-    """``pid -> (parent id, start time)`` of every process visible in ``/proc``."""
+    """``pid -> (parent id, start time)`` of every live process visible in ``/proc``.
+
+    Zombies are left out: they hold nothing, cannot be killed again, and have no children.
+    """
     table = {}
     for entry in os.scandir("/proc"):
         if entry.name.isdigit():
@@ -73,7 +78,8 @@ def _table() -> dict[int, tuple[int, bytes]]:
                 with open(f"/proc/{entry.name}/stat", "rb") as handle:
                     text = handle.read()
                 fields = text[text.rindex(b")") + 2:].split()
-                table[int(entry.name)] = (int(fields[1]), fields[19])
+                if fields[0] not in (b"Z", b"X"):
+                    table[int(entry.name)] = (int(fields[1]), fields[19])
             except (OSError, ValueError, IndexError):
                 continue
     return table
@@ -142,16 +148,66 @@ def jail_processes(token_entry: bytes) -> set[int]:
     return Finder(token_entry)()
 
 
+def kill_found(find, pause: float = 0.0, seconds: float = 5.0) -> int:
+    """SIGKILL the processes ``find()`` returns until it returns none; return how many.
+
+    ``find`` is a :class:`Finder` (or any callable giving ids); it is called again after
+    each round, since a process may fork while being killed, ``pause`` seconds later, for at
+    most ``seconds`` in all.
+    """
+    killed = 0
+    deadline = time.monotonic() + seconds
+    while True:
+        pids = find()
+        if not pids:
+            break
+        for pid in pids:
+            try:
+                os.kill(pid, signal.SIGKILL)
+                killed += 1
+            except OSError:
+                pass
+        if time.monotonic() >= deadline:
+            break
+        time.sleep(pause)
+    return killed
+
+
+def _unescape(field: str) -> str:
+    """A path of ``mountinfo``, whose space, tab, newline and backslash are octal escapes."""
+    return re.sub(r"\\([0-7]{3})", lambda m: chr(int(m.group(1), 8)), field)
+
+
+def mounts(path: str = "/proc/self/mountinfo") -> list[tuple[str, str, str, set[str]]]:
+    """``(device, mount point, file system type, super options)`` of each mount listed in a
+    ``mountinfo`` file, the device as ``major:minor``.
+
+    Raises
+    ------
+    OSError
+        If the file cannot be read (the process is gone, say).
+    """
+    with open(path) as handle:
+        lines = handle.read().splitlines()
+    found = []
+    for line in lines:
+        left, _, right = line.partition(" - ")
+        fields, tail = left.split(), right.split()
+        if len(fields) >= 5 and tail:
+            options = set(tail[2].split(",")) if len(tail) > 2 else set()
+            found.append((fields[2], _unescape(fields[4]), tail[0], options))
+    return found
+
+
 def _tmpfs_devices() -> set[int]:
+    """Devices of the tmpfs mounted in the grader's own mount namespace."""
     devices = set()
     try:
-        with open("/proc/self/mountinfo") as handle:
-            for line in handle:
-                left, _, right = line.partition(" - ")
-                if right.split()[:1] == ["tmpfs"]:
-                    major, minor = left.split()[2].split(":")
-                    devices.add(os.makedev(int(major), int(minor)))
-    except (OSError, ValueError, IndexError):
+        for device, _, kind, _ in mounts():
+            if kind == "tmpfs":
+                major, minor = device.split(":")
+                devices.add(os.makedev(int(major), int(minor)))
+    except (OSError, ValueError):
         pass
     return devices
 
@@ -168,22 +224,26 @@ def _status_bytes(pid: int) -> int:
     return total
 
 
-def _open_files(pid: int):
-    """``(link target, stat result)`` of the regular files ``pid`` holds open."""
-    folder = f"/proc/{pid}/fd"
-    try:
-        names = os.listdir(folder)
-    except OSError:
-        return
-    for name in names:
-        path = f"{folder}/{name}"
+def open_files(pids) -> dict[tuple[int, int], tuple[str, os.stat_result]]:
+    """The regular files the processes ``pids`` hold open, once each:
+    ``(device, inode) -> (link target, stat result)``."""
+    files = {}
+    for pid in pids:
+        folder = f"/proc/{pid}/fd"
         try:
-            target = os.readlink(path)
-            info = os.stat(path)
+            names = os.listdir(folder)
         except OSError:
             continue
-        if stat.S_ISREG(info.st_mode):
-            yield target, info
+        for name in names:
+            path = f"{folder}/{name}"
+            try:
+                target = os.readlink(path)
+                info = os.stat(path)
+            except OSError:
+                continue
+            if stat.S_ISREG(info.st_mode):
+                files[(info.st_dev, info.st_ino)] = (target, info)
+    return files
 
 
 def _private_tmpfs(pids, own_namespace) -> int:
@@ -194,20 +254,14 @@ def _private_tmpfs(pids, own_namespace) -> int:
             namespace = os.stat(f"/proc/{pid}/ns/mnt").st_ino
             if namespace == own_namespace or namespace in seen_namespaces:
                 continue
-            seen_namespaces.add(namespace)
-            with open(f"/proc/{pid}/mountinfo") as handle:
-                lines = handle.read().splitlines()
-        except OSError:
+            table = mounts(f"/proc/{pid}/mountinfo")
+        except OSError:  # gone: another process of the namespace may still show it
             continue
-        for line in lines:
-            left, _, right = line.partition(" - ")
-            fields = left.split()
-            if right.split()[:1] != ["tmpfs"] or len(fields) < 5:
+        seen_namespaces.add(namespace)
+        for device, point, kind, _ in table:
+            if kind != "tmpfs" or device in seen_devices:
                 continue
-            if fields[2] in seen_devices:
-                continue
-            seen_devices.add(fields[2])
-            point = fields[4].replace("\\040", " ")
+            seen_devices.add(device)
             try:
                 info = os.statvfs(f"/proc/{pid}/root{point}")
             except OSError:
@@ -216,21 +270,21 @@ def _private_tmpfs(pids, own_namespace) -> int:
     return total
 
 
-def memory_of(pids) -> int:
-    """Memory held by the processes ``pids`` (see the module docstring), in bytes."""
-    tmpfs = _tmpfs_devices()
-    files: dict[tuple[int, int], int] = {}
-    total = 0
-    for pid in pids:
-        total += _status_bytes(pid)
-        for target, info in _open_files(pid):
-            if target.startswith("/memfd:") or info.st_dev in tmpfs:
-                files[(info.st_dev, info.st_ino)] = info.st_blocks * 512
+def _own_namespace() -> int | None:
     try:
-        own = os.stat("/proc/self/ns/mnt").st_ino
+        return os.stat("/proc/self/ns/mnt").st_ino
     except OSError:
-        own = None
-    return total + sum(files.values()) + _private_tmpfs(pids, own)
+        return None
+
+
+def memory_of(pids, files, own_namespace: int | None) -> int:
+    """Memory held by the processes ``pids`` (see the module docstring), in bytes, given
+    the files they hold open (:func:`open_files`) and the grader's mount namespace."""
+    tmpfs = _tmpfs_devices()
+    total = sum(_status_bytes(pid) for pid in pids)
+    total += sum(info.st_blocks * 512 for target, info in files.values()
+                 if target.startswith("/memfd:") or info.st_dev in tmpfs)
+    return total + _private_tmpfs(pids, own_namespace)
 
 
 # --------------------------------------------------------------------------- disk
@@ -280,14 +334,10 @@ def folder_size(root: str, cap: int | None = None) -> int:
     return total
 
 
-def deleted_open_files(pids, device: int) -> int:
-    """Allocated bytes of the deleted files on ``device`` that ``pids`` hold open."""
-    files = {}
-    for pid in pids:
-        for _, info in _open_files(pid):
-            if info.st_nlink == 0 and info.st_dev == device:
-                files[info.st_ino] = info.st_blocks * 512
-    return sum(files.values())
+def deleted_open_files(files, device: int) -> int:
+    """Allocated bytes of the deleted files on ``device`` among ``files`` (:func:`open_files`)."""
+    return sum(info.st_blocks * 512 for _, info in files.values()
+               if info.st_nlink == 0 and info.st_dev == device)
 
 
 # --------------------------------------------------------------------------- watchdog
@@ -297,8 +347,9 @@ class Watchdog(threading.Thread):
 
     Parameters
     ----------
-    token_entry : bytes
-        ``NAME=token`` as found in the environment of the jail's processes.
+    find : Finder
+        Finds the jail's processes (shared with whoever kills them, so that what it learnt
+        of them serves there too).
     workdir : str
         The host work folder.
     memory : int or None
@@ -308,8 +359,8 @@ class Watchdog(threading.Thread):
     group : grader.cgroup.Group or None
         The jail's control group, if it has one.
     kill : callable
-        ``kill(pids)``: kills every process of the jail (called with ``None``, from this
-        thread or from :meth:`check`).
+        ``kill()``: kills every process of the jail (called from this thread or from
+        :meth:`check`, with the measuring lock held).
 
     Attributes
     ----------
@@ -319,11 +370,16 @@ class Watchdog(threading.Thread):
         Most memory measured (by the control group when there is one), in bytes.
     peak_disk : int
         Largest size of the work folder measured, in bytes.
+
+    Notes
+    -----
+    One measurement looks the jail's processes and their open files up once, for both the
+    memory and the deleted files of the work folder.
     """
 
-    def __init__(self, token_entry: bytes, workdir: str, memory, disk, group, kill):
+    def __init__(self, find: Finder, workdir: str, memory, disk, group, kill):
         super().__init__(name="grader-watchdog", daemon=True)
-        self._find = Finder(token_entry)
+        self._find = find
         self._workdir = workdir
         self._memory = memory
         self._disk = disk
@@ -334,53 +390,68 @@ class Watchdog(threading.Thread):
         self.violation: str | None = None
         self.peak_memory: int | None = None
         self.peak_disk = 0
+        self._namespace = _own_namespace()
         try:
             self._device = os.stat(workdir).st_dev
         except OSError:
             self._device = None
 
-    def check_memory(self) -> str | None:
-        """Measure the memory once; return the violation so far (see :attr:`violation`)."""
+    def _record(self, violation: str) -> None:
+        self.violation = self.violation or violation
+
+    def _check_memory(self):
+        """Measure the memory once; return the open files of the jail's processes if this
+        looked them up (for :meth:`_check_disk`), else None."""
         if self._group is not None:
             if self._memory is not None and self._group.oom_kills():
-                self.violation = self.violation or memory_violation(self._memory)
+                self._record(memory_violation(self._memory))
             peak = self._group.peak() or self._group.memory()
             if peak is not None:
                 self.peak_memory = max(self.peak_memory or 0, peak)
-        elif self._memory is not None:
-            pids = self._find()
-            used = memory_of(pids)
-            self.peak_memory = max(self.peak_memory or 0, used)
-            if used > self._memory and self.violation is None:
-                self.violation = memory_violation(self._memory)
-        return self._act()
+            return None
+        if self._memory is None:
+            return None
+        pids = self._find()
+        files = open_files(pids)
+        used = memory_of(pids, files, self._namespace)
+        self.peak_memory = max(self.peak_memory or 0, used)
+        if used > self._memory:
+            self._record(memory_violation(self._memory))
+        return files
 
-    def check_disk(self) -> str | None:
-        """Measure the work folder once; return the violation so far."""
-        if self._disk is not None and self.violation is None:
-            try:
-                size = folder_size(self._workdir, self._disk)
-                if size <= self._disk and self._device is not None:
+    def _check_disk(self, files=None) -> None:
+        """Measure the work folder once (``files``: the jail's open files, if looked up)."""
+        try:
+            size = folder_size(self._workdir, self._disk)
+            if size <= self._disk and self._device is not None:
+                if files is None:
                     pids = self._group.pids() if self._group is not None else self._find()
-                    size += deleted_open_files(pids, self._device)
-            except Unreadable:
-                size = None
-            if size is None:
-                self.violation = "made part of its work folder unreadable to the grader"
-            else:
-                self.peak_disk = max(self.peak_disk, size)
-                if size > self._disk:
-                    self.violation = disk_violation(self._disk)
-        return self._act()
+                    files = open_files(pids)
+                size += deleted_open_files(files, self._device)
+        except Unreadable:
+            self._record("made part of its work folder unreadable to the grader")
+            return
+        self.peak_disk = max(self.peak_disk, size)
+        if size > self._disk:
+            self._record(disk_violation(self._disk))
+
+    def _disk_due(self) -> bool:
+        return self._disk is not None and self.violation is None
 
     def check(self) -> str | None:
-        """Measure memory and work folder once; return the first bound passed, or None."""
+        """Measure memory and work folder once; return the first bound passed, or None.
+
+        Over a bound, the jail is killed (again, if it was already).
+        """
         with self._lock:
-            return self.check_memory() or self.check_disk()
+            files = self._check_memory()
+            if self._disk_due():
+                self._check_disk(files)
+            return self._act()
 
     def _act(self) -> str | None:
         if self.violation is not None:
-            self._kill(None)
+            self._kill()
         return self.violation
 
     def run(self) -> None:
@@ -392,18 +463,20 @@ class Watchdog(threading.Thread):
         next_disk = 0.0
         while not self._stop_event.is_set():
             started = time.monotonic()
+            spent = None
             try:
                 with self._lock:
-                    if self.check_memory() is not None:
+                    files = self._check_memory()
+                    spent = time.monotonic() - started
+                    if self._disk_due() and started >= next_disk:
+                        self._check_disk(files)
+                        walked = time.monotonic() - started - spent
+                        next_disk = started + spent + max(INTERVAL, 10 * walked)
+                    if self._act() is not None:
                         return
-                spent = time.monotonic() - started
-                if started >= next_disk:
-                    walk = time.monotonic()
-                    with self._lock:
-                        if self.check_disk() is not None:
-                            return
-                    next_disk = walk + max(INTERVAL, 10 * (time.monotonic() - walk))
             except Exception:  # a failed measurement must not end the watch
+                pass
+            if spent is None:
                 spent = time.monotonic() - started
             self._stop_event.wait(max(INTERVAL, 10 * spent))  # about a tenth of a core
 

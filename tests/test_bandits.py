@@ -12,6 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from course import bandits
 from course.bandits import (KLUCB, UCB1, BanditAlgorithm, DecayingEpsilonGreedy, EpsilonGreedy,
                             RegretCurves, ThompsonSampling, bernoulli_kl, kl_ucb_index, kl_upper_confidence,
                             lai_robbins_constant, regret_curves, run_bandit, ucb1_index,
@@ -316,38 +317,72 @@ def test_errors_name_the_problem():
 # --------------------------------------------------------------------------- regret_curves
 
 
-@pytest.mark.parametrize("algorithm", [EpsilonGreedy(0.1), DecayingEpsilonGreedy(5.0, 0.2), UCB1(), KLUCB(),
-                                       ThompsonSampling()], ids=lambda a: type(a).__name__)
+ALGORITHMS = [EpsilonGreedy(0.1), DecayingEpsilonGreedy(5.0, 0.2), UCB1(), KLUCB(), ThompsonSampling()]
+
+
+@pytest.mark.parametrize("algorithm, means", [(a, [0.5, 0.4, 0.2]) for a in ALGORITHMS]
+                         + [(ThompsonSampling(), [0.6, 0.45])], ids=lambda x: getattr(type(x), "__name__", None))
+def test_regret_curves_of_one_problem_are_those_of_run_bandit(algorithm, means):
+    """Through select (any arms, or Thompson sampling), the same seed gives run_bandit's curves exactly."""
+    assert not (len(means) == 2 and type(algorithm) in bandits._TWO_ARM_RULES)
+    curves = regret_curves(algorithm, means, 200, 40, rng=11)
+    run = run_bandit(algorithm, means, 200, 40, rng=11)
+    lower, upper = run.regret_band()
+    assert curves.mean.shape == curves.lower.shape == curves.upper.shape == (1, 200)
+    np.testing.assert_allclose(curves.mean[0], run.mean_regret, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(curves.lower[0], lower, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(curves.upper[0], upper, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("algorithm", [EpsilonGreedy(0.0), UCB1(), UCB1(0.5), KLUCB(), KLUCB(3.0)],
+                         ids=lambda a: repr(a))
+def test_two_arm_rules_choose_the_arm_of_select(algorithm):
+    """Each two-arm rule picks select's arm wherever the two indices differ (unseen, 0 and 1 means too)."""
+    rng = np.random.default_rng(3)
+    rule = bandits._TWO_ARM_RULES[type(algorithm)]
+    for t, low in [(0, 0), (1, 0), (2, 0), (3, 1), (10, 0), (10, 1), (80, 1), (5000, 1)]:
+        counts = rng.integers(low, 40, size=(4000, 2))                  # low 1: every arm seen
+        sums = np.floor(rng.random((4000, 2)) * (counts + 1))          # from 0 to all successes
+        index = {EpsilonGreedy: lambda: bandits._empirical_means(counts, sums, np.inf),
+                 UCB1: lambda: ucb1_index(bandits._empirical_means(counts, sums, 0.0), counts, t,
+                                          algorithm.exploration),
+                 KLUCB: lambda: kl_ucb_index(np.clip(bandits._empirical_means(counts, sums, 0.0), 0, 1),
+                                             counts, t, algorithm.c)}[type(algorithm)]()
+        untied = index[:, 0] != index[:, 1]
+        assert untied.mean() > 0.5
+        chosen = algorithm.select(t, counts, sums, rng)
+        one = rule(algorithm, t, counts.T.astype(np.float64), sums.T.copy(), rng)
+        np.testing.assert_array_equal(one[untied], chosen[untied] == 1)
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS, ids=lambda a: type(a).__name__)
 def test_regret_curves_agree_with_run_bandit(algorithm):
-    """The two-arm batch has the law of run_bandit: mean regrets within a few standard errors."""
+    """The two-arm batch has the law of run_bandit: mean regrets within four standard errors."""
     problems = np.array([[0.6, 0.45], [0.3, 0.0], [0.2, 0.9]])
     curves = regret_curves(algorithm, problems, 300, 200, rng=5)
     assert isinstance(curves, RegretCurves)
     assert curves.mean.shape == curves.lower.shape == curves.upper.shape == (3, 300)
     assert np.all(np.diff(curves.mean, axis=1) >= -1e-12)            # regret never decreases
+    np.testing.assert_allclose(curves.mean - curves.lower, curves.upper - curves.mean)
     for k, means in enumerate(problems):
         run = run_bandit(algorithm, means, 300, 200, rng=6)
-        se = math.hypot(run.regret[:, -1].std(ddof=1), (curves.upper[k, -1] - curves.mean[k, -1]) / 1.96
-                        * math.sqrt(200)) / math.sqrt(200)
-        assert abs(curves.mean[k, -1] - run.mean_regret[-1]) <= 4 * se + 0.5, (means, curves.mean[k, -1],
-                                                                               run.mean_regret[-1])
+        sd_curves = (curves.upper[k, -1] - curves.mean[k, -1]) / 1.96 * math.sqrt(200)
+        se = math.hypot(run.regret[:, -1].std(ddof=1), sd_curves) / math.sqrt(200)
+        assert abs(curves.mean[k, -1] - run.mean_regret[-1]) <= 4 * se, (means, curves.mean[k, -1],
+                                                                         run.mean_regret[-1])
 
 
-def test_regret_curves_band_and_generic_path():
-    """The band is mean -/+ 1.96 sd / sqrt(R); three arms go through select and agree in law."""
-    curves = regret_curves(UCB1(), [0.5, 0.4, 0.2], 200, 150, rng=1)
-    run = run_bandit(UCB1(), [0.5, 0.4, 0.2], 200, 150, rng=2)
-    assert curves.mean.shape == (1, 200)
-    half = curves.upper - curves.mean
-    np.testing.assert_allclose(curves.mean - curves.lower, half)
-    se = run.regret[:, -1].std(ddof=1) / math.sqrt(150)
-    assert abs(curves.mean[0, -1] - run.mean_regret[-1]) <= 6 * se
-    same = regret_curves(UCB1(), [0.5, 0.4, 0.2], 200, 150, rng=1)
-    np.testing.assert_array_equal(same.mean, curves.mean)             # seeded: reproducible
-    # one run on a deterministic bandit: the regret counts the pulls of the worse arm, a band of width 0
+def test_regret_curves_on_a_deterministic_bandit():
+    """One run, outcomes 1 and 0: UCB1's two-arm rule makes run_bandit's pulls, with a band of width 0."""
     exact = regret_curves(UCB1(), [[1.0, 0.0]], 50, 1, rng=0)
-    steps = np.diff(np.concatenate([[0.0], exact.mean[0]]))
-    assert set(steps) <= {0.0, 1.0} and np.all(exact.lower == exact.mean)
+    run = run_bandit(UCB1(), [1.0, 0.0], 50, 1, rng=0)
+    # the first two pulls try both arms, in either order; from then on nothing is random
+    np.testing.assert_array_equal(exact.mean[0, 1:], run.regret[0, 1:])
+    assert exact.mean[0, 1] == 1.0 and 1 < exact.mean[0, -1] < 25
+    assert np.all(exact.lower == exact.mean) and np.all(exact.upper == exact.mean)
+    same = regret_curves(UCB1(), [[0.6, 0.4], [0.5, 0.45]], 100, 20, rng=1)
+    again = regret_curves(UCB1(), [[0.6, 0.4], [0.5, 0.45]], 100, 20, rng=1)
+    np.testing.assert_array_equal(same.mean, again.mean)              # seeded: reproducible
 
 
 def test_regret_curves_reject_bad_inputs():

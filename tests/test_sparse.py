@@ -174,9 +174,11 @@ def test_from_successors_normalizes_padding_repeats_and_order():
     dense = FiniteMDP(P, np.where(P > 0, mdp.r[0], 0), [1.0, 0, 0], horizon=2)
     np.testing.assert_allclose(mdp.expected_reward, dense.expected_reward)
     # a canonical input is kept as a view, not copied
-    canon = FiniteMDP.from_successors(np.array(succ, dtype=np.intp), np.array(prob), np.ones((3, 1)),
-                                      [1.0, 0, 0], horizon=5)
-    assert canon.successors(3)[1].base is not None and canon.kernel_nbytes > 0
+    canon_succ, canon_prob = np.array(succ, dtype=np.intp), np.array(prob)
+    canon = FiniteMDP.from_successors(canon_succ, canon_prob, np.ones((3, 1)), [1.0, 0, 0], horizon=5)
+    assert np.shares_memory(canon.successors(3)[0], canon_succ)
+    assert np.shares_memory(canon.successors(3)[1], canon_prob)
+    assert canon.kernel_nbytes == canon_succ.nbytes + canon_prob.nbytes
     longer = mdp.replace(horizon=4)
     assert longer.is_sparse and longer.horizon == 4
     np.testing.assert_array_equal(longer.P[3], mdp.P[0])
@@ -283,8 +285,10 @@ def _same(a, b, rtol=1e-10):
             _same(x, y, rtol)
     elif isinstance(a, (np.ndarray, float, int, np.floating, np.integer)):
         np.testing.assert_allclose(np.asarray(b, dtype=float), np.asarray(a, dtype=float), rtol=rtol, atol=rtol)
-    elif a is None or isinstance(a, (str, bool)):
+    elif a is None or isinstance(a, str):
         assert a == b
+    else:  # a result of a kind not compared here must not pass unchecked
+        raise AssertionError(f"_same cannot compare a {type(a).__name__}")
 
 
 def test_other_algorithms_give_the_same_results_on_the_sparse_form():

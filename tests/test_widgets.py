@@ -287,6 +287,11 @@ def test_image_is_drawn_for_high_density_screens_and_shown_at_the_figure_size():
     assert ui.view.layout.width == "600px" and ui.view.layout.max_width == "100%"
     assert ui.view.layout.height == "auto"
     assert (ui.view.width, ui.view.height) == ("600", "300")
+    assert ui.label.layout.max_width == "600px"                          # the text wraps at the figure's width
+    fig.fig.set_size_inches(3.0, 2.0)
+    ui.update(p=0.4)                                                     # a narrow figure: the sliders' width
+    assert png_size(ui.png) == (600, 400) and ui.view.layout.width == "300px"
+    assert ui.label.layout.max_width == widgets.SLIDER_WIDTH
 
 
 def test_status_text_wraps_and_is_escaped():

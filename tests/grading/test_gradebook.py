@@ -16,6 +16,7 @@ import pytest
 
 from grader import authoring, exports, gradebook, skip_unused_import_cost
 from grader.gradebook import Gradebook, GradebookError, main_gradebook
+from grader.text import clean_text
 from grading_support import SOURCE
 
 WHEN = "2026-01-05T10:00:00Z"
@@ -420,11 +421,14 @@ def test_formula_cells_are_text(db, name):
     with Gradebook.open(db) as book:
         book.set_roster([{"id": "101", "name": name, "email": name + "@x.org"}])
         book.record_batch("H01", [h01("101", 2, 3)], when=WHEN)
+        shown = clean_text(name)  # a tab or carriage return becomes a space
+        shown = "'" + shown if shown.startswith(("=", "+", "-", "@")) else shown
         for export in (exports.moodle_export(book), exports.canvas_export(book),
                        exports.moodle_export(book, identify_by="id")):
-            for line in csv.reader(io.StringIO(export.text)):
-                for cell in line:
-                    assert not cell.startswith(("=", "+", "-", "@", "\t", "\r")), cell
+            cells = [cell for line in csv.reader(io.StringIO(export.text)) for cell in line]
+            assert shown in cells  # the student's row is there, its name quoted
+            for cell in cells:
+                assert not cell.startswith(("=", "+", "-", "@", "\t", "\r")), cell
 
 
 HOSTILE = ["Robert'); DROP TABLE students;--", 'say "hi", then leave', "x' OR '1'='1",
@@ -484,10 +488,13 @@ def test_command_line_end_to_end(tmp_path, capsys, fixture_session):
     write_batch(out, [row("101", "H00", {"q1": 2, "q2": 2, "q3": 0, "q4": 1.5}, maxima),
                       row("102", "H00", {"q1": 0, "q2": 2, "q3": 3, "q4": 3}, maxima)])
     roster = tmp_path / "roster.csv"
-    roster.write_text("\ufeffID,Name,Email\n101,Ann Lee,ann@uni.edu\n102,Bo,bo@uni.edu\n",
-                      encoding="utf-8")
+    roster.write_text("\ufeffID,Name,Email\n101,Ann Lee,ann@uni.edu\n102,Bo,bo@uni.edu\n"
+                      "101,Ann Again,ann2@uni.edu\n", encoding="utf-8")
 
     assert main_gradebook([db, "roster", str(roster)]) == 0
+    captured = capsys.readouterr()
+    assert "2 student(s) in the roster" in captured.out
+    assert "warning: roster row 3 repeats the id 101; the first is kept" in captured.err
     assert main_gradebook([db, "record", str(out), str(SOURCE)]) == 0
     captured = capsys.readouterr()
     assert "2 new" in captured.out and "broken.json" in captured.err

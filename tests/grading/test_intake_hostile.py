@@ -17,7 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from grader import authoring, batch, intake
+from grader import authoring, batch, finding, intake
 from grading_support import LEVEL, SOURCE, filled
 
 CONTROL = re.compile("[\x00-\x1f\x7f-\x9f\u202a-\u202e\u2066-\u2069]")
@@ -161,11 +161,23 @@ def test_the_repairs_are_told_in_the_note(tmp_path, session):
     assert read_nb(tmp_path, session, filled()).note == ""  # nothing to tell for a clean notebook
 
 
+def test_tens_of_thousands_of_tags_are_repaired_in_linear_time(tmp_path, session):
+    # one tag duplicated at the end: the repair must deduplicate 90,000 tags (quadratic
+    # deduplication took minutes here, blocking the whole batch)
+    tags = [f"t{i}" for i in range(90_000)]
+    nb = filled()
+    nb["cells"][CODE]["metadata"]["tags"] = tags + ["t0", "t1,t2"]
+    path = write_nb(tmp_path / "x.ipynb", nb)
+    got = within(60, intake.read_submission, path, session)
+    assert_valid(got)
+    assert got.nb.cells[CODE].metadata.tags == tags and "'tags'" in got.note
+
+
 def test_lone_surrogates_and_odd_strings_become_encodable(tmp_path, session):
     text = json.dumps(filled()).replace("import numpy as np", "import numpy as np  # \\ud800 \\udfff")
     got = read_nb(tmp_path, session, text)
     assert_valid(got)
-    assert "\ufffd" in got.nb.cells[1].source
+    assert "import numpy as np  # \ufffd \ufffd" in got.nb.cells[1].source  # one per surrogate
 
 
 @pytest.mark.parametrize("text, words", [
@@ -197,6 +209,22 @@ def test_deep_v3_metadata_is_trimmed_before_the_upgrade(tmp_path, session):
     got = read_nb(tmp_path, session, json.dumps(data))
     assert_valid(got)
     assert "def softplus" in "\n".join(c.source for c in got.nb.cells)
+
+
+def test_a_long_v3_notebook_keeps_every_line_and_a_non_text_input_is_refused(tmp_path, session):
+    # only metadata counts against MAX_METADATA_ITEMS: more source lines than that are kept
+    v3 = json.loads(nbformat.writes(nbformat.convert(copy.deepcopy(session.notebook), 3), version=3))
+    cells = v3["worksheets"][0]["cells"]
+    index, code = next((i, c) for i, c in enumerate(cells) if c["cell_type"] == "code")
+    lines = [f"x{i} = {i}\n" for i in range(intake.MAX_METADATA_ITEMS + 1)]
+    code["input"] = lines
+    got = read_nb(tmp_path, session, json.dumps(v3))
+    assert_valid(got)
+    assert got.nb.cells[index].source == "".join(lines) and got.note == ""
+    assert "def softplus" in "\n".join(c.source for c in got.nb.cells)
+    code["input"] = [1, 2]
+    got = read_nb(tmp_path, session, json.dumps(v3))
+    assert got.nb is None and got.error == f"cell {index + 1} has no text source"
 
 
 def test_recursion_anywhere_in_the_rebuild_is_caught(tmp_path, session, monkeypatch):
@@ -483,7 +511,7 @@ def test_a_folder_nested_thousands_deep_is_searched_only_so_far(tmp_path):
 
 
 def test_a_huge_student_folder_is_scanned_only_so_far(tmp_path, monkeypatch):
-    monkeypatch.setattr(intake, "MAX_FOLDER_ENTRIES", 50)
+    monkeypatch.setattr(finding, "MAX_FOLDER_ENTRIES", 50)
     crowd = tmp_path / "crowd"
     crowd.mkdir()
     for i in range(200):
@@ -525,6 +553,12 @@ def test_unreadable_folders_are_problems_or_skipped(tmp_path, monkeypatch):
     assert found["ann"].path == tmp_path / "ann" / "work" / "hw.ipynb"
 
 
+def test_intake_offers_the_names_of_finding():
+    for name in ("find_submissions", "file_key", "display_name", "Submission", "MAX_KEY_BYTES",
+                 "MAX_FOLDER_DEPTH", "MAX_FOLDER_ENTRIES"):
+        assert getattr(intake, name) is getattr(finding, name) and name in intake.__all__
+
+
 def test_only_a_missing_folder_raises(tmp_path):
     with pytest.raises(ValueError, match="does not exist"):
         intake.find_submissions(tmp_path / "nope")
@@ -559,8 +593,9 @@ def test_a_folder_of_hostile_entries_grades_everyone_else(tmp_path, session):
     rows = batch.grade_folder(session, folder, tmp_path / "out", jobs=1, cell_timeout=10,
                               sandbox=LEVEL, cache_dir=tmp_path / "cache", progress=False)
     by = {r["student"]: r for r in rows}
-    for student in ("good", "tagged", "José", long_id, "deepmeta"):
-        assert (by[student]["status"], by[student]["total"]) == ("ok", 10), by[student]
+    graded = ("good", "tagged", "José", long_id, "deepmeta")
+    for student in graded:
+        assert (by[student]["status"], by[student]["total"]) == ("ok", session.max_points), by[student]
     assert "tags" in by["tagged"]["message"]
     expected = {"pipe": "named pipe", "deep": "nested too deeply", "many": "over the limit",
                 "?]0;pwned??[2J": "not valid JSON", "twïn": "several entries"}
@@ -569,7 +604,7 @@ def test_a_folder_of_hostile_entries_grades_everyone_else(tmp_path, session):
     out = tmp_path / "out"
     results = sorted(p.name for p in (out / "results").iterdir())
     pages = sorted(p.name for p in (out / "feedback").iterdir())
-    assert len(results) == len(pages) == len(rows) == 10
+    assert len(results) == len(pages) == len(rows) == len(graded) + len(expected)
     assert all(len(name.encode()) <= intake.MAX_KEY_BYTES + 5 for name in results + pages)
     for text in [(out / "grades.csv").read_text(encoding="utf-8"), (out / "summary.html").read_text()] + \
             [(out / "feedback" / p).read_text(encoding="utf-8") for p in pages]:

@@ -109,7 +109,11 @@ def test_many_files_are_stopped_near_the_disk_cap(tmp_path, jails, level):
     assert jail.violation == "wrote more than 32 MiB into its work folder"
     assert "wrote everything" not in texts(result.nb.cells[0])
     assert texts(result.nb.cells[1]) == ""
-    assert cap < written < cap + 400 * MiB
+    assert jail.peak_disk > cap
+    # Stopped near the cap, not before it: the kernel's own files (its connection file and
+    # sockets, a few KiB) also count, so the kill may come just as a 4 MiB file ends at the
+    # cap exactly, and they are gone once the run is over.
+    assert cap - MiB < written < cap + 400 * MiB
 
 
 MEMFD_ATTACK = """
@@ -142,10 +146,11 @@ def test_memfd_buffers_are_stopped_near_the_memory_cap(tmp_path, jails, level, u
 PROCESSES_ATTACK = """
 import subprocess, sys, time
 code = "import time; x = b'p' * (200 * 2**20); print('ready', flush=True); time.sleep(60)"
-children = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE)
-            for _ in range(10)]  # 2000 MiB together, 200 MiB each
-for child in children:
-    child.stdout.readline()
+children = []
+for _ in range(10):           # 2000 MiB together, 200 MiB each, at most 400 MiB a second
+    children.append(subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE))
+    children[-1].stdout.readline()
+    time.sleep(0.5)
 print("all allocated")
 time.sleep(30)
 """
@@ -162,8 +167,9 @@ def test_processes_under_the_address_space_cap_are_stopped_together(tmp_path, ja
     report("processes", jail)
     assert result.status == "killed", result.message
     assert jail.violation == "used more than 512 MiB of memory in total"
-    # Unbounded, the children would hold over 2 GiB; the watchdog may lag a little on a
-    # loaded machine (a control group does not lag at all).
+    # Unbounded, the children would hold over 2 GiB; they grow at most 400 MiB a second, so
+    # only a watchdog blind for seconds lets them all allocate, or 1 GiB past the cap.
+    assert "all allocated" not in texts(result.nb.cells[0])
     assert jail.peak_memory is not None and jail.peak_memory < cap + 1024 * MiB
 
 
@@ -276,12 +282,34 @@ def test_close_removes_the_group_and_stops_the_watchdog_even_after_a_kill(tmp_pa
     assert watch.jail_processes(jails[-1]._token_entry()) == set()
 
 
-def test_a_jail_whose_disk_is_made_unreadable_is_stopped(tmp_path, jails):
+def test_a_folder_unreadable_for_a_while_is_measured_not_punished(tmp_path, jails):
     code = ("import os\nos.mkdir('d')\nopen('d/x', 'w').write('x')\nos.chmod('d', 0)\n"
             "import time\ntime.sleep(2)\nos.chmod('d', 0o700)\nprint('done')")
     result = execute("none", tmp_path, code, disk=64 * MiB)
     # The grader gives itself the rights back (it owns the folder, or is root) and measures.
     assert result.status == "ok" and jails[-1].violation is None
+
+
+HIDDEN_ATTACK = """
+import os, time
+os.mkdir("d")
+os.chmod("d", 0o300)          # write and search, but no listing: names the grader must find
+block = b"h" * (4 * 2**20)
+for i in range(16):           # 64 MiB in the folder
+    with open(f"d/f{i}.bin", "wb") as f:
+        f.write(block)
+time.sleep(5)
+print("hid everything")
+"""
+
+
+def test_files_in_a_folder_without_read_rights_count(tmp_path, jails):
+    result = execute("none", tmp_path, HIDDEN_ATTACK, disk=32 * MiB)
+    jail = jails[-1]
+    report("hidden", jail)
+    assert result.status == "killed", result.message
+    assert jail.violation == "wrote more than 32 MiB into its work folder"
+    assert "hid everything" not in texts(result.nb.cells[0])
 
 
 # --------------------------------------------------------------------------- detection
@@ -315,7 +343,7 @@ def test_the_group_of_a_dead_grader_is_swept_with_its_processes():
     for folder in stale.folders:
         os.rename(folder, os.path.join(os.path.dirname(folder), name))
         renamed.append(os.path.join(os.path.dirname(folder), name))
-    stale.folders, stale._procs = renamed, [os.path.join(f, "cgroup.procs") for f in renamed]
+    stale.folders = renamed
     left = subprocess.Popen(["sleep", "60"], preexec_fn=stale.join)
     try:
         fresh = cgroup.Group(place, 64 * MiB, 8)  # sweeps the stale group

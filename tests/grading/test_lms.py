@@ -6,6 +6,7 @@ and NFD, legacy (unflagged) names, time stamps, and hostile entries.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -150,7 +151,7 @@ def test_a_moodle_download(tmp_path, folders):
         "choice": "bakery.ipynb: the only notebook",
         "notes": [f"ignored Alan Turing_10001_assignfeedback_file_{sep}comments.pdf: "
                   "a feedback file"],
-        "in_roster": True, "sha256": alan["sha256"]}
+        "in_roster": True, "sha256": hashlib.sha256(notebook("alan")).hexdigest()}
     elodie = students["10002"]
     assert elodie["name"] == ELODIE and unicodedata.is_normalized("NFC", elodie["chosen"])
     assert elodie["chosen"] == f"{ELODIE}_10002_assignsubmission_file_{sep}bakery.ipynb"
@@ -491,6 +492,16 @@ def test_roster_formats(tmp_path):
             ("201", "collected", "Alan Turing", "alan@example.org"),
             ("202", "missing", "Ada Lovelace", "")], number
         assert got.problems == ()
+
+
+def test_a_roster_over_the_size_cap_is_refused_not_cut(tmp_path):
+    make_zip([entry("turingalan_201_9001_bakery.ipynb", notebook("alan"))], tmp_path / "c.zip")
+    roster = write_roster(tmp_path / "big.csv", "id,name,email\n201,Alan Turing,a@x.org\n")
+    with open(roster, "r+b") as handle:
+        handle.truncate(50 * 1024**2 + 1)  # sparse: over the 50 MB cap without writing it
+    with pytest.raises(ValueError, match="over the 50.0 MB limit"):
+        lms.collect(tmp_path / "c.zip", tmp_path / "out", roster=roster)
+    assert not (tmp_path / "out" / "201.ipynb").exists()
 
 
 def test_detect_layout():

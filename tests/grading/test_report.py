@@ -106,7 +106,7 @@ def test_each_writer_alone_takes_strange_rows(session):
 def test_canonical_rows_keep_what_is_sane(session):
     row = report.canonical_row(session, good_row(session, "\x1b[31meve", message="late\n"))
     assert row["student"] == "?[31meve" and row["key"] == intake.file_key("\x1b[31meve")
-    assert row["message"] == "late " and row["status"] == "ok" and row["total"] == 10.0
+    assert row["message"] == "late " and row["status"] == "ok" and row["total"] == session.max_points
     assert list(row["questions"]) == list(session.ids)
     blank = report.canonical_row(session, None)
     assert blank["total"] == 0.0 and blank["status"] == "" and blank["student"] == ""

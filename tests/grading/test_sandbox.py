@@ -235,14 +235,39 @@ class _nothing:
         return False
 
 
-def test_kill_tagged_finds_processes_by_token(tmp_path):
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` is a live process (a zombie is not)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as handle:
+            text = handle.read()
+    except OSError:
+        return False
+    return text[text.rindex(b")") + 2:][:1] not in (b"Z", b"X")
+
+
+def test_kill_tagged_finds_processes_by_token_and_their_children(tmp_path):
     token = "t" * 32
     env = dict(os.environ, **{sandbox.TOKEN_VARIABLE: token})
-    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"], env=env)
+    # The tagged process starts a child with an empty environment: found as a descendant.
+    code = ("import subprocess, time\n"
+            "child = subprocess.Popen(['sleep', '60'], env={})\n"
+            "print(child.pid, flush=True)\n"
+            "time.sleep(60)")
+    tagged = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE)
+    bystander = subprocess.Popen(["sleep", "60"])
     try:
-        time.sleep(0.2)
-        assert sandbox.kill_tagged(token) >= 1
-        assert child.wait(timeout=5) == -9
+        grandchild = int(tagged.stdout.readline())
+        assert _alive(grandchild)
+        assert sandbox.kill_tagged(token) >= 2
+        assert tagged.wait(timeout=5) == -9
+        deadline = time.monotonic() + 5
+        while _alive(grandchild) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _alive(grandchild)
+        assert bystander.poll() is None  # untagged and unrelated: left alone
     finally:
-        if child.poll() is None:
-            child.kill()
+        for process in (tagged, bystander):
+            if process.poll() is None:
+                process.kill()
+            process.wait()
+        tagged.stdout.close()

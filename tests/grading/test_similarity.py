@@ -398,7 +398,7 @@ def test_planted_copies_rank_above_every_independent_pair(session, classroom):
 def test_reordered_cells_are_matched_to_their_originals(session, classroom):
     submissions, _ = classroom
     pair = similarity.compare(session, {k: submissions[k] for k in ("s22", "copy-reordered")})[0]
-    assert pair.score == 1.0
+    assert pair.score == 1.0 and len(pair.cells) >= 4  # the four question cells at least
     for match in pair.cells[:4]:
         first, second = (submissions[pair.first]["cells"][match.first],
                          submissions[pair.second]["cells"][match.second])
@@ -469,6 +469,26 @@ def test_report_reads_a_folder_and_writes_the_page(session, classroom, tmp_path)
     assert len(pairs) <= 2 and (pairs[0].first, pairs[0].second) == ("copy-verbatim", "s00")
     page = out.read_text(encoding="utf-8")
     assert "copy-verbatim" in page and "broken" in page and "not valid JSON" in page
+
+
+def test_a_collected_folder_is_read_by_its_lms_ids(session, classroom, tmp_path):
+    from grader import lms
+
+    submissions, _ = classroom
+    source = tmp_path / "class"
+    source.mkdir()
+    for name, student in (("José", "s00"), ("copy", "copy-verbatim")):
+        (source / f"{name}.ipynb").write_text(json.dumps(submissions[student]), encoding="utf-8")
+    lms.collect(source, tmp_path / "collected", roster=write_roster(tmp_path))
+    notebooks, skipped = similarity.read_folder(session, tmp_path / "collected")
+    assert sorted(notebooks) == ["José", "copy"]  # not the file key Jos~C3~A9
+    assert list(skipped) == ["zed"] and "nothing submitted" in skipped["zed"]
+
+
+def write_roster(folder):
+    path = folder / "roster.csv"
+    path.write_text("id,name\nJosé,José\ncopy,Copy\nzed,Zed\n", encoding="utf-8")
+    return path
 
 
 def test_main_similarity(tmp_path, classroom, capsys):

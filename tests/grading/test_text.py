@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from grader.text import MAX_TEXT, MAX_TREE_DEPTH, clean_text, clean_tree
+from grader.text import MAX_TEXT, MAX_TREE_DEPTH, clean_text, clean_tree, encodable
 
 #: Characters that must never survive: ESC and the other C0/C1 controls, DEL, bidi
 #: embeddings, overrides and isolates, marks, zero-width characters, BOM, separators.
@@ -47,6 +47,14 @@ def test_plain_text_is_kept_and_breaks_become_spaces():
     assert clean_text("José Ñúñez, 3/4 = 0.75 ✓ 学生") == "José Ñúñez, 3/4 = 0.75 ✓ 学生"
     assert clean_text("a\nb\r\nc\td") == "a b c d"
     assert clean_text("e\u0301") == "\u00e9"  # NFC
+
+
+def test_each_lone_surrogate_becomes_one_replacement_and_nothing_else_changes():
+    assert clean_text("a\ud800b\udfff\udc00c \ufffd") == "a?b??c \ufffd"
+    assert encodable("a\ud800b \ufffd") == "a\ufffdb \ufffd"
+    assert encodable("x\ud800", "?") == "x?"
+    plain = "José \x1b ✓"
+    assert encodable(plain) is plain
 
 
 def test_length_is_capped_with_an_ellipsis():

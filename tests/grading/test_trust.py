@@ -366,3 +366,23 @@ def test_a_submission_that_kills_its_worker_costs_its_neighbours_nothing(session
     assert [rows[f"neighbour{i}"]["total"] for i in range(5)] == [10] * 5
     assert rows["killer"]["status"] == "killed" and rows["killer"]["attempts"] == 2
     assert "worker process died" in rows["killer"]["message"]
+
+
+def test_the_job_key_is_that_of_the_bytes_graded(session, tmp_path, monkeypatch):
+    # The file changes between the cheap hash and the reading: what is stored must describe
+    # the bytes that were graded, so that the next run neither skips a change nor regrades.
+    from grader import intake
+
+    folder = tmp_path / "submissions"
+    folder.mkdir()
+    write(folder, "ann", filled())
+    real = intake.file_digest
+    monkeypatch.setattr(intake, "file_digest", lambda path, cap: ("0" * 64, ""))
+    first = grade(session, folder, tmp_path / "out", tmp_path / "cache", jobs=1)
+    monkeypatch.setattr(intake, "file_digest", real)
+    result = tmp_path / "out" / "results" / "ann.json"
+    stamp = result.stat().st_mtime_ns
+    second = grade(session, folder, tmp_path / "out", tmp_path / "cache", jobs=1)
+    assert first[0]["total"] == second[0]["total"] == 10
+    assert second[0]["job_key"] == first[0]["job_key"]
+    assert result.stat().st_mtime_ns == stamp  # up to date: not graded again

@@ -28,7 +28,8 @@ from pathlib import Path
 import nbformat
 from nbformat import v4
 
-from grader.authoring import Session, grader_metadata, load_session, mask_magics, solution_blocks
+from grader.authoring import (MANUAL_PROMPT, Session, grader_metadata, load_session, mask_magics,
+                              solution_blocks)
 from grader.report import write_atomically
 from grader.selfcheck import encode_specs
 
@@ -60,7 +61,7 @@ def public_specs(session: Session) -> list[dict]:
     return [
         {"id": q.id, "kind": q.kind, "name": q.name, "points": q.points,
          "tolerance": dict(q.tolerance), "public": dict(q.public)}
-        for q in session.questions
+        for q in session.automatic_questions
     ]
 
 
@@ -107,6 +108,21 @@ def _free_id(cell, index: int, used: set) -> str:
     return cell_id
 
 
+def _manual_cell(cell, question, index: int, metadata: dict):
+    """The student's cell of a manual question: a markdown cell asks for the answer (the
+    source holds the model answer), a code cell keeps its code outside the solution blocks."""
+    metadata["grader"] = {"id": question.id, "kind": question.kind, "points": question.points}
+    metadata["deletable"] = False
+    if cell.cell_type == "markdown":
+        prompt = MANUAL_PROMPT.format(points=f"{question.points:g}")
+        return v4.new_markdown_cell(prompt, id=question.id, metadata=metadata)
+    try:
+        source = student_source(cell.source)
+    except ValueError as exc:
+        raise ValueError(f"cell {index} (question {question.id}): {exc}") from None
+    return v4.new_code_cell(source, id=question.id, metadata=metadata)
+
+
 def student_notebook(session: Session):
     """Build the student notebook of ``session`` (a new ``NotebookNode``; the source is untouched)."""
     questions = {q.id: q for q in session.questions}
@@ -119,7 +135,9 @@ def student_notebook(session: Session):
             continue
         question = questions.get(meta.get("id")) if meta else None
         metadata = _kept_metadata(cell)
-        if cell.cell_type != "code":
+        if question is not None and not question.automatic:
+            cells.append(_manual_cell(cell, question, index, metadata))
+        elif cell.cell_type != "code":
             new = copy.deepcopy(cell)
             new["id"], new["metadata"] = _free_id(cell, index, used), metadata
             cells.append(new)

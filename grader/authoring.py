@@ -3,10 +3,13 @@
 A session source ``solutions/<name>.ipynb`` is an ordinary notebook with three kinds of
 annotations (``docs/authoring.md`` explains them with an example):
 
-- notebook metadata ``course = {"session": "H01", "name": "bakery"}``;
+- notebook metadata ``course = {"session": "H01", "name": "bakery"}``, with optionally
+  ``"late"``: the due date and late policy (:mod:`grader.late`);
 - *question cells*: code cells whose metadata ``grader`` holds ``id``, ``kind``
   (``"value"`` or ``"function"``), ``name``, ``points`` and optionally ``tolerance`` and
-  ``public``;
+  ``public``; or markdown or code cells of kind ``"manual"`` (graded by hand from a review
+  sheet, :mod:`grader.review`), whose metadata holds ``id``, ``kind``, ``points`` and
+  ``rubric``;
 - *hidden cells*: code cells whose metadata ``grader`` is ``{"hidden_for": "<id>"}``; their
   source ends with an expression giving the hidden calls of a function question.
 
@@ -18,6 +21,7 @@ student version. Every malformed annotation raises a ``ValueError`` naming the c
 from __future__ import annotations
 
 import ast
+import dataclasses
 import hashlib
 import keyword
 import math
@@ -31,10 +35,15 @@ END_MARKER = "### END SOLUTION"
 PLACEHOLDER_PREFIX = "# PLACEHOLDER:"
 FUNCTION_PLACEHOLDER = 'raise NotImplementedError("replace this line with your code")'
 
-KINDS = ("value", "function")
+KINDS = ("value", "function", "manual")
+#: The kinds graded by the grader itself (a manual question is scored by hand).
+AUTOMATIC_KINDS = ("value", "function")
 PUBLIC_TYPES = ("float", "int", "array", "distribution", "policy", "str", "bool")
 PUBLIC_KEYS = ("type", "shape", "range", "cases")
 QUESTION_KEYS = ("id", "kind", "name", "points", "tolerance", "public")
+MANUAL_KEYS = ("id", "kind", "points", "rubric")
+#: What the student finds in a manual question's markdown cell (the source holds the model answer).
+MANUAL_PROMPT = "*Your answer here (graded by hand, {points} points).*"
 DEFAULT_TOLERANCE = {"rtol": 1e-6, "atol": 1e-9}
 RESERVED_NAMES = frozenset({"check"})
 
@@ -51,10 +60,11 @@ class Question:
     id : str
         Question id, e.g. ``"q1"``; unique in the session.
     kind : str
-        ``"value"`` (a named result of the notebook) or ``"function"`` (a function the
-        grader calls on hidden inputs).
+        ``"value"`` (a named result of the notebook), ``"function"`` (a function the
+        grader calls on hidden inputs) or ``"manual"`` (a cell read and scored by hand).
     name : str
-        The variable or function name looked up in the notebook's namespace.
+        The variable or function name looked up in the notebook's namespace (``""`` for a
+        manual question).
     points : int or float
         Points of the question (positive).
     tolerance : dict
@@ -64,6 +74,9 @@ class Question:
     hidden_calls : str or None
         Source of the hidden cell of a function question (statements ending with an
         expression that evaluates to the list of calls); ``None`` for a value question.
+    rubric : str or None
+        How a manual question is scored (shown on the review sheet and the feedback page);
+        ``None`` for the other kinds.
     """
 
     id: str
@@ -73,6 +86,12 @@ class Question:
     tolerance: dict
     public: dict
     hidden_calls: str | None
+    rubric: str | None = None
+
+    @property
+    def automatic(self) -> bool:
+        """Whether the grader scores this question itself (every kind but ``"manual"``)."""
+        return self.kind in AUTOMATIC_KINDS
 
 
 @dataclass(frozen=True)
@@ -93,6 +112,9 @@ class Session:
         The source notebook itself (treat as read-only; copy before changing it).
     path : pathlib.Path or None
         Where the source was read from, when it came from a file.
+    late : dict or None
+        The due date and late policy of the metadata ``course.late`` (checked by
+        :func:`grader.late.make_policy`), None when the session states none.
     """
 
     session_id: str
@@ -101,11 +123,22 @@ class Session:
     source_hash: str
     notebook: Any = field(compare=False, repr=False)
     path: Path | None = field(default=None, compare=False)
+    late: dict | None = field(default=None, compare=False)
 
     @property
     def ids(self) -> tuple[str, ...]:
         """Question ids in notebook order."""
         return tuple(q.id for q in self.questions)
+
+    @property
+    def automatic_questions(self) -> tuple[Question, ...]:
+        """The questions the grader scores itself, in notebook order."""
+        return tuple(q for q in self.questions if q.automatic)
+
+    @property
+    def manual_questions(self) -> tuple[Question, ...]:
+        """The questions scored by hand, in notebook order."""
+        return tuple(q for q in self.questions if not q.automatic)
 
     @property
     def max_points(self) -> float:
@@ -320,16 +353,33 @@ def _check_tolerance(tolerance) -> dict:
     return {**DEFAULT_TOLERANCE, **{k: float(v) for k, v in tolerance.items()}}
 
 
-def _question(meta: dict) -> Question:
-    unknown = sorted(set(meta) - set(QUESTION_KEYS))
+def _manual_question(meta: dict) -> Question:
+    qid = meta.get("id")
+    unknown = sorted(set(meta) - set(MANUAL_KEYS))
     if unknown:
-        raise ValueError(f"unknown grader metadata keys {unknown} (allowed: {list(QUESTION_KEYS)})")
+        raise ValueError(f"question {qid}: unknown keys {unknown} for a manual question "
+                         f"(allowed: {list(MANUAL_KEYS)})")
+    points = meta.get("points")
+    if not (_is_number(points) and points > 0):
+        raise ValueError(f"question {qid}: 'points' must be a positive number, got {points!r}")
+    rubric = meta.get("rubric")
+    if not isinstance(rubric, str) or not rubric.strip():
+        raise ValueError(f"question {qid}: a manual question needs a 'rubric' (how it is scored)")
+    return Question(qid, "manual", "", points, {}, {}, None, rubric)
+
+
+def _question(meta: dict) -> Question:
     qid = meta.get("id")
     if not isinstance(qid, str) or not _QUESTION_ID.fullmatch(qid):
         raise ValueError(f"question id {qid!r} must be a short identifier such as 'q1'")
+    if meta.get("kind") == "manual":
+        return _manual_question(meta)
+    unknown = sorted(set(meta) - set(QUESTION_KEYS))
+    if unknown:
+        raise ValueError(f"unknown grader metadata keys {unknown} (allowed: {list(QUESTION_KEYS)})")
     kind = meta.get("kind")
     if kind not in KINDS:
-        raise ValueError(f"question {qid}: unknown kind {kind!r} (allowed: value, function)")
+        raise ValueError(f"question {qid}: unknown kind {kind!r} (allowed: {', '.join(KINDS)})")
     name = meta.get("name")
     if name is None:
         raise ValueError(f"question {qid}: missing 'name' (the variable or function to grade)")
@@ -389,6 +439,13 @@ def _parse(nb, path) -> Session:
     for key, value in (("session", session_id), ("name", name)):
         if not isinstance(value, str) or not _SESSION_WORD.fullmatch(value):
             raise ValueError(f"notebook metadata course.{key} must be a short word, got {value!r}")
+    late = course.get("late")
+    if late is not None:
+        from grader.late import make_policy
+
+        if not isinstance(late, dict):
+            raise ValueError("notebook metadata course.late must be a dict (see grader.late)")
+        make_policy(late)
     questions, hidden = {}, {}
     for index, cell in enumerate(nb.cells):
         meta = grader_metadata(cell)
@@ -397,12 +454,19 @@ def _parse(nb, path) -> Session:
             raise ValueError(f"{where}: grader metadata must be a dict")
         if "setup" in meta or "check" in meta:
             raise ValueError(f"{where}: a generated self-check cell; is this a student notebook?")
+        question = None
         if cell.cell_type != "code":
-            if meta:
-                raise ValueError(f"{where}: grader metadata on a {cell.cell_type} cell")
             if BEGIN_MARKER in cell.source or END_MARKER in cell.source:
                 raise ValueError(f"{where}: solution markers are only supported in code cells")
-            continue
+            if not meta:
+                continue
+            if cell.cell_type != "markdown" or meta.get("kind") != "manual":
+                raise ValueError(f"{where}: grader metadata on a {cell.cell_type} cell (only a "
+                                 "manual question may be a markdown cell)")
+            try:
+                question = _question(meta)
+            except ValueError as exc:
+                raise ValueError(f"{where}: {exc}") from None
         if "hidden_for" in meta:
             if set(meta) != {"hidden_for"}:
                 raise ValueError(f"{where}: a hidden cell's metadata is only {{'hidden_for': id}}")
@@ -415,12 +479,12 @@ def _parse(nb, path) -> Session:
                 raise ValueError(f"{where}: hidden cell for {qid!r} {exc}") from None
             hidden[qid] = (where, cell.source)
             continue
-        question = None
         try:
-            if meta:
+            if meta and question is None and cell.cell_type == "code":
                 question = _question(meta)
             value_name = question.name if question is not None and question.kind == "value" else None
-            solution_blocks(cell.source, value_name)
+            if cell.cell_type == "code":
+                solution_blocks(cell.source, value_name)
         except ValueError as exc:
             raise ValueError(f"{where}: {exc}") from None
         if question is None:
@@ -428,7 +492,7 @@ def _parse(nb, path) -> Session:
         if question.id in questions:
             raise ValueError(f"{where}: duplicate question id {question.id!r}")
         for other in questions.values():
-            if other.name == question.name:
+            if question.name and other.name == question.name:
                 raise ValueError(f"{where}: questions {other.id} and {question.id} both grade {question.name!r}")
         questions[question.id] = question
     if not questions:
@@ -444,12 +508,13 @@ def _parse(nb, path) -> Session:
             if q.id not in hidden:
                 raise ValueError(f"function question {q.id} has no hidden cell "
                                  f"(a code cell with grader metadata {{'hidden_for': '{q.id}'}})")
-            q = Question(q.id, q.kind, q.name, q.points, q.tolerance, q.public, hidden[q.id][1])
+            q = dataclasses.replace(q, hidden_calls=hidden[q.id][1])
         final.append(q)
     import nbformat  # imported late: slow to import, and the self-check never needs it
 
     digest = hashlib.sha256(nbformat.writes(nb).encode("utf-8")).hexdigest()
-    return Session(session_id, name, tuple(final), digest, nb, None if path is None else Path(path))
+    return Session(session_id, name, tuple(final), digest, nb, None if path is None else Path(path),
+                   None if late is None else dict(late))
 
 
 def load_session(path: str | Path) -> Session:

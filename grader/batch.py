@@ -55,7 +55,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from grader import intake, report
+from grader import intake, late, manual, report
 from grader import sandbox as jail_module
 from grader.files import remove_tree
 from grader.text import clean_tree
@@ -241,7 +241,7 @@ def reference_answers(session, settings: Settings, cache_dir=None, workroot=None
         detail = f" (run: {result.status}, {result.message})" if result.status != "ok" else ""
         raise GradingError(f"the solution notebook of {session.session_id} does not answer "
                            f"{'; '.join(broken)}{detail}")
-    for question in session.questions:
+    for question in session.automatic_questions:
         points, message = compare.score(question, answers[question.id], answers[question.id])
         if points != question.points:
             raise GradingError(f"the solution of {question.id} does not match itself ({message})")
@@ -254,7 +254,8 @@ def _blank_questions(session, message: str) -> dict:
     return {q.id: {"points": 0.0, "max": q.points, "message": message} for q in session.questions}
 
 
-#: Keys of every result row (a row may also hold ``"transient": true``).
+#: Keys of every result row (a row may also hold ``"transient": true``, the ``"answers"`` to
+#: the manual questions (:mod:`grader.manual`) and what :mod:`grader.late` adds).
 ROW_KEYS = frozenset({"schema", "student", "session", "job_key", "status", "message",
                       "isolation", "questions", "total", "max", "seconds", "attempts"})
 
@@ -330,12 +331,19 @@ def compute_row(student: str, nb, note: str, job_key: str, session, reference: d
                                 attempts=attempts)
         questions = {}
         for question in session.questions:
-            points, message = compare.score(question, answers[question.id], reference[question.id])
+            if question.automatic:
+                points, message = compare.score(question, answers[question.id],
+                                                reference[question.id])
+            else:
+                points, message = 0.0, manual.PENDING
             questions[question.id] = {"points": float(points), "max": question.points,
                                       "message": message}
         message = "; ".join(filter(None, [note, result.message]))
-        return result_row(session, student, job_key, result.status, message,
-                          result.isolation, questions, result.seconds, attempts)
+        row = result_row(session, student, job_key, result.status, message,
+                         result.isolation, questions, result.seconds, attempts)
+        if session.manual_questions:
+            row["answers"] = manual.answers_of(result.nb, session)
+        return row
     except Exception as exc:  # one submission must never stop the batch
         return ungraded_row(session, student, job_key, "error",
                             f"not graded yet: the grader failed on this submission "
@@ -347,10 +355,15 @@ def write_row(results_dir, key: str, row: dict) -> dict:
     """Write ``row``, its text cleaned, atomically as ``results_dir/<key>.json``; return it.
 
     Every string (the student id and the messages included) goes through
-    :func:`grader.text.clean_tree`: no control character, terminal escape or lone surrogate
-    reaches a result file, whatever the notebook or its file name held.
+    :func:`grader.text.clean_tree`, and the answers to manual questions through
+    :func:`grader.manual.clean_answers`: no control character (but the line breaks of those
+    answers), terminal escape or lone surrogate reaches a result file, whatever the notebook
+    or its file name held.
     """
-    row = clean_tree(row)
+    answers = row.get("answers")
+    row = clean_tree({k: v for k, v in row.items() if k != "answers"})
+    if answers is not None:  # multi-line text and whole images: cleaned their own way
+        row["answers"] = manual.clean_answers(answers)
     write_json_atomically(Path(results_dir) / f"{key}.json", row)
     return row
 
@@ -461,7 +474,7 @@ def grade_folder(session, submissions, out, *, jobs: int | None = None,
                  limits: jail_module.Limits | None = None, sandbox: str = "auto",
                  force: bool = False, cache_dir=None, progress: bool = True,
                  max_bytes: int = intake.MAX_BYTES, scheduler: str | None = None,
-                 students=None) -> list[dict]:
+                 students=None, late_policy=None) -> list[dict]:
     """Grade every submission of ``submissions`` for ``session`` into ``out``.
 
     Parameters
@@ -498,6 +511,10 @@ def grade_folder(session, submissions, out, *, jobs: int | None = None,
         Address of a Dask scheduler (``tcp://host:8786``): run the submissions on its
         workers (:mod:`grader.cluster`) instead of local processes. The reference answers
         are still computed here, and every result file is written here.
+    late_policy : grader.late.LatePolicy, optional
+        The due date and late policy (default: the session's own, if it states one). Each
+        row then gets its ``penalty`` and ``late`` (:func:`grader.late.apply`), from the
+        time in the LMS manifest or, in a plain folder, the file's time (with a warning).
 
     Returns
     -------
@@ -530,9 +547,35 @@ def grade_folder(session, submissions, out, *, jobs: int | None = None,
     out = Path(out)
     results_dir = out / "results"
     results_dir.mkdir(parents=True, exist_ok=True)
+    if late_policy is None and session.late is not None:
+        late_policy = late.make_policy(session.late)
     with _exclusive(out / ".batch.lock"), _runner(scheduler, jobs) as graded:
-        return _grade_locked(session, found, out, results_dir, settings, graded, force, only,
+        rows = _grade_locked(session, found, out, results_dir, settings, graded, force, only,
                              cache_dir, progress)
+        rows = _with_lateness(session, rows, submissions, late_policy, results_dir)
+        report.write_reports(session, rows, out)
+        return rows
+
+
+def _with_lateness(session, graded: list, folder, policy, results_dir) -> list:
+    """The rows of ``graded`` (``(submission, row)`` pairs) with the lateness of each
+    submission under ``policy`` (none when None), their result files rewritten where it
+    changed."""
+    times = late.submission_times(folder) if policy is not None else {}
+    settled = []
+    for entry, row in graded:
+        try:
+            base = {k: v for k, v in row.items() if k not in ("penalty", "late")}
+            base["total"] = round(sum(q["points"] for q in base["questions"].values()), 6)
+            if policy is not None and entry.path is not None:
+                when, source = times.get(entry.student) or (late.file_time(entry.path), "file")
+                new = late.apply(base, late.assess(policy, when, session.max_points, source))
+            else:
+                new = base
+        except (AttributeError, KeyError, TypeError):  # a damaged result file: kept as it is
+            new = row
+        settled.append(new if new == row else write_row(results_dir, entry.key, new))
+    return settled
 
 
 def submissions_of(folder) -> list:
@@ -677,6 +720,4 @@ def _grade_locked(session, found, out, results_dir, settings, graded, force, onl
         if bar is not None:
             bar.close()
     _remove_quietly(out / WORK_FOLDER)
-    ordered = [rows[s.key] for s in found if s.key in rows]
-    report.write_reports(session, ordered, out)
-    return ordered
+    return [(entry, rows[entry.key]) for entry in found if entry.key in rows]

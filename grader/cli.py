@@ -96,7 +96,33 @@ def _grade_parser() -> argparse.ArgumentParser:
                              "row is kept")
     parser.add_argument("--gradebook", type=Path, default=None,
                         help="SQLite gradebook of the course to record the grades into")
+    late = parser.add_argument_group("late work (given, they replace the session's course.late)")
+    late.add_argument("--due", default=None, metavar="TIME",
+                      help="due date, ISO 8601 (2026-10-05T23:59:00+02:00)")
+    late.add_argument("--late-policy", choices=("none", "penalty", "refuse"), default=None)
+    late.add_argument("--penalty-per-day", type=float, default=None, metavar="PERCENT",
+                      help="percent of the session's points lost per day late (penalty)")
+    late.add_argument("--penalty-cap", type=float, default=None, metavar="PERCENT",
+                      help="most percent lost to lateness (default 100)")
+    late.add_argument("--deadline", default=None, metavar="TIME",
+                      help="hard deadline: later work is refused")
+    late.add_argument("--timezone", default=None, metavar="ZONE",
+                      help="time zone of times written without offset (Europe/Paris)")
     return parser
+
+
+def _late_policy(args, session):
+    """The late policy: the command line's, when it gives any, replaces the session's
+    ``course.late`` as a whole (``ValueError`` if bad)."""
+    from grader import late
+
+    given = {"due": args.due, "policy": args.late_policy, "per_day": args.penalty_per_day,
+             "cap": args.penalty_cap, "deadline": args.deadline}
+    fields = ({k: v for k, v in given.items() if v is not None}
+              if any(v is not None for v in given.values()) else dict(session.late or {}))
+    if args.timezone is not None:
+        fields["timezone"] = args.timezone
+    return late.make_policy(fields)
 
 
 def _lms_details(folder) -> dict:
@@ -159,6 +185,7 @@ def main_grade(argv: list[str]) -> int:
     if not args.submissions.exists():
         return usage_error(f"submissions {args.submissions} do not exist")
     try:
+        policy = _late_policy(args, session)
         folder = _collected(args, session)
     except ValueError as exc:
         return usage_error(str(exc))
@@ -166,7 +193,7 @@ def main_grade(argv: list[str]) -> int:
         results = batch.grade_folder(session, folder, args.out, jobs=args.jobs,
                                      cell_timeout=args.timeout, sandbox=args.sandbox,
                                      force=args.force, scheduler=args.scheduler,
-                                     students=args.student)
+                                     students=args.student, late_policy=policy)
     except ValueError as exc:  # a --student that handed nothing in
         return usage_error(str(exc))
     except (batch.GradingError, RuntimeError, OSError) as exc:
@@ -182,14 +209,26 @@ def main_grade(argv: list[str]) -> int:
     if retried:
         print(f"note: {retried} submission(s) needed more than one run (a kernel died or ran out "
               "of time; see the attempts column of results/)", file=sys.stderr)
+    late_rows = [row for row in results if row.get("late", {}).get("days")]
+    if late_rows:
+        refused = sum(1 for row in late_rows if row["late"].get("refused"))
+        print(f"late: {len(late_rows)} submission(s), {refused} refused (see the penalty column)",
+              file=sys.stderr)
+    if policy is not None and any("the time is the file's" in row.get("late", {}).get("message", "")
+                                  for row in results):
+        print("warning: some submission times are file times (no LMS manifest): a copy or an "
+              "unzip may have changed them", file=sys.stderr)
     if args.gradebook is not None:
         import sqlite3
 
-        from grader import gradebook
+        from grader import gradebook, report
 
         try:
             summary = gradebook.record_into(args.gradebook, session, results,
                                             **_lms_details(folder), roster=args.roster)
+            with gradebook.Gradebook.open(args.gradebook) as book:
+                report.write_reports(session, book.with_manual_points(session.session_id,
+                                                                      results), args.out)
         except (gradebook.GradebookError, sqlite3.Error, OSError) as exc:
             print(f"error: could not record into {args.gradebook} ({exc}); the results are "
                   f"saved: run `python -m grader gradebook {args.gradebook} record {args.out} "
@@ -210,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point: dispatch to ``assign`` or ``grade``; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     skip_unused_import_cost()
-    commands = ("assign", "grade", "gradebook", "similarity")
+    commands = ("assign", "grade", "gradebook", "review", "similarity")
     if not argv or argv[0] not in commands:
         print("usage: python -m grader {assign,grade,gradebook,similarity} ...\n"
               "  assign SOURCE [--check]   write or check the student notebook\n"
@@ -218,7 +257,10 @@ def main(argv: list[str] | None = None) -> int:
               "        [--timeout S] [--force] [--sandbox auto|bwrap|none] [--solutions DIR]\n"
               "        [--roster CSV] [--layout auto|moodle|canvas|plain] [--student ID]...\n"
               "        [--gradebook DB]\n"
+              "        [--due TIME] [--late-policy none|penalty|refuse] [--penalty-per-day P]\n"
+              "        [--penalty-cap P] [--deadline TIME] [--timezone ZONE]\n"
               "  gradebook DB {record|show|set|unset|weights|policy|roster|history|export} ...\n"
+              "  review {sheet OUT SOURCE | import CSV... --gradebook DB --who NAME}\n"
               "  similarity SESSION SUBMISSIONS --out FILE [--top N]",
               file=sys.stderr)
         return 0 if argv[:1] in (["-h"], ["--help"]) else 2
@@ -231,6 +273,10 @@ def main(argv: list[str] | None = None) -> int:
         from grader.gradebook import main_gradebook
 
         return main_gradebook(rest)
+    if command == "review":
+        from grader.review import main_review
+
+        return main_review(rest)
     if command == "similarity":
         from grader.similarity import main_similarity
 

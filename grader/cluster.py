@@ -205,8 +205,12 @@ def _row_problem(row: dict, session, student: str, job_key: str, isolation: str)
     from grader.run import STATUSES
 
     keys = set(row)
-    if not batch.ROW_KEYS <= keys or not keys <= batch.ROW_KEYS | {"transient"}:
+    if not batch.ROW_KEYS <= keys or not keys <= batch.ROW_KEYS | {"transient", "answers"}:
         return "unexpected keys"
+    manual_ids = {q.id for q in session.manual_questions}
+    if "answers" in row and not (isinstance(row["answers"], dict)
+                                 and set(row["answers"]) == manual_ids):
+        return "wrong answers to the manual questions"
     if row["status"] not in (*STATUSES, "transient") or not isinstance(row["message"], str):
         return "a wrong status or message"
     if row.get("transient", True) is not True:

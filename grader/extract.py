@@ -108,7 +108,7 @@ def answers_request(session: Session, nonce: str, *, call_timeout: float = DEFAU
     plan = [
         [q.id, q.kind, q.name,
          final_expression_program(q.hidden_calls, "_calls") if q.kind == "function" else None]
-        for q in session.questions
+        for q in session.automatic_questions
     ]
     return {"plan": plan, "nonce": nonce, "caps": [MAX_DEPTH, MAX_ITEMS, MAX_STR],
             "call_timeout": float(call_timeout), "budget": max_bytes - 2 * len(nonce) - 64}
@@ -283,7 +283,8 @@ def parse_answers(text: str, nonce: str, session: Session,
     Returns
     -------
     dict
-        ``{question id: answer}`` for every question of the session, in session order.
+        ``{question id: answer}`` for every question the grader scores (not the manual
+        ones), in session order.
         A question whose answer is absent or malformed gets ``{"type": "error", ...}``;
         with no framed line, with two or more, or with an unreadable one, every question
         gets an error saying why. Never raises for bad ``text``.
@@ -291,7 +292,7 @@ def parse_answers(text: str, nonce: str, session: Session,
     _check_nonce(nonce)
 
     def every(message):
-        return {q.id: {"type": "error", "message": message} for q in session.questions}
+        return {q.id: {"type": "error", "message": message} for q in session.automatic_questions}
 
     if isinstance(text, bytes):
         text = text.decode("utf-8", "replace")
@@ -317,7 +318,7 @@ def parse_answers(text: str, nonce: str, session: Session,
             or type(document["answers"]) is not dict):
         return every("the answer line does not have the expected layout")
     answers = {}
-    for q in session.questions:
+    for q in session.automatic_questions:
         raw = document["answers"].get(q.id)
         if raw is None:
             answers[q.id] = {"type": "error", "message": "no answer was extracted for this question"}

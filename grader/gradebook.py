@@ -20,7 +20,9 @@ What is stored
     it, with its points question by question in
     ``scores(student_id, session_id, question_id, points, max_points, message)``.
     ``job_key`` is the submission's hash (:mod:`grader.batch`), ``submitted_at`` when it
-    was handed in (when known) and ``recorded_at`` when this grade was recorded.
+    was handed in (when known) and ``recorded_at`` when this grade was recorded;
+    ``penalty`` the points lost to lateness and ``late`` why (:mod:`grader.late`): the
+    session's total is ``max(0, sum of the effective points - penalty)``.
 ``overrides(student_id, session_id, question_id, points, who, why, at)``
     Manual points. An override replaces the automatic points of its question, and nothing
     automatic ever removes it: re-recording a session, even after a ``--force`` regrade,
@@ -74,7 +76,7 @@ from pathlib import Path
 from grader.text import MAX_TEXT, clean_text
 
 #: The layout version this module writes (``PRAGMA user_version``).
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 # MAX_TEXT (from grader.text): longest name, email or message kept (characters).
 #: Longest id (student, session, question) kept (characters).
 MAX_ID = 200
@@ -152,6 +154,9 @@ MIGRATIONS: tuple[tuple[str, ...], ...] = (
             value TEXT NOT NULL)""",
      "INSERT INTO settings (key, value) VALUES ('missing_policy', 'exclude')",
      "CREATE INDEX audit_by_student ON audit (student_id, seq)"),
+    # 3 -> 4: late work: the points a result loses to lateness, and why.
+    ("ALTER TABLE results ADD COLUMN penalty REAL NOT NULL DEFAULT 0",
+     "ALTER TABLE results ADD COLUMN late TEXT NOT NULL DEFAULT ''"),
 )
 
 
@@ -220,11 +225,17 @@ class SessionRow:
     manual : tuple of str
         The question ids whose points are manual.
     total : float or None
-        Sum of ``points`` (None when missing).
+        ``max(0, sum of points - penalty)`` (None when missing).
     max_points : float
     message, job_key : str
     submitted_at, recorded_at : str or None
         ISO 8601 UTC times (``2026-01-31T12:00:00Z``).
+    penalty : float
+        Points lost to lateness (:mod:`grader.late`).
+    late : str
+        Why ("" when on time or without a due date).
+    comments : dict
+        The comment (``why``) of each manual score, by question id.
     """
 
     student: str
@@ -239,6 +250,9 @@ class SessionRow:
     job_key: str
     submitted_at: str | None
     recorded_at: str | None
+    penalty: float = 0.0
+    late: str = ""
+    comments: dict = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -629,10 +643,15 @@ class Gradebook:
                                                qmax if qmax is not None else 0.0,
                                                _text(item.get("message")))
         when = submitted_at.get(student) if isinstance(submitted_at, Mapping) else submitted_at
+        lateness = row.get("late") if isinstance(row.get("late"), dict) else {}
+        penalty = _number(row.get("penalty")) or 0.0
+        if when is None and lateness.get("submitted"):
+            when = lateness["submitted"]
         return {"student": student, "status": status, "message": _text(row.get("message")),
                 "job_key": _text(row.get("job_key"), MAX_ID), "scores": scores,
                 "max": _number(row.get("max")),
-                "submitted_at": None if when is None else _iso(when)}
+                "submitted_at": None if when is None else _iso(when),
+                "penalty": max(0.0, penalty), "late": _text(lateness.get("message", ""))}
 
     @staticmethod
     def _write_session(db, sid: str, name, max_points, questions) -> None:
@@ -660,21 +679,23 @@ class Gradebook:
         if names.get(student):
             db.execute("UPDATE students SET name = ? WHERE student_id = ? AND name = ''",
                        (_text(names[student], MAX_ID), student))
-        old = db.execute("SELECT status, message, job_key, submitted_at FROM results "
+        old = db.execute("SELECT status, message, job_key, submitted_at, penalty, late FROM results "
                          "WHERE student_id = ? AND session_id = ?", (student, sid)).fetchone()
         old_scores = {q: (p, m, msg) for q, p, m, msg in db.execute(
             "SELECT question_id, points, max_points, message FROM scores "
             "WHERE student_id = ? AND session_id = ?", (student, sid))}
         submitted = item["submitted_at"] if item["submitted_at"] is not None else (
             old[3] if old else None)
-        new_key = (item["status"], item["message"], item["job_key"], submitted)
+        new_key = (item["status"], item["message"], item["job_key"], submitted, item["penalty"],
+                   item["late"])
         if old is not None and tuple(old) == new_key and old_scores == item["scores"]:
             return "unchanged"
         db.execute("INSERT INTO results (student_id, session_id, status, message, job_key, "
-                   "submitted_at, recorded_at) VALUES (?, ?, ?, ?, ?, ?, ?) "
+                   "submitted_at, penalty, late, recorded_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?) "
                    "ON CONFLICT (student_id, session_id) DO UPDATE SET status = excluded.status, "
                    "message = excluded.message, job_key = excluded.job_key, "
-                   "submitted_at = excluded.submitted_at, recorded_at = excluded.recorded_at",
+                   "submitted_at = excluded.submitted_at, penalty = excluded.penalty, "
+                   "late = excluded.late, recorded_at = excluded.recorded_at",
                    (student, sid, *new_key, at))
         db.execute("DELETE FROM scores WHERE student_id = ? AND session_id = ?", (student, sid))
         for qid, (points, qmax, message) in item["scores"].items():
@@ -684,10 +705,14 @@ class Gradebook:
         kept = [q for (q,) in db.execute("SELECT question_id FROM overrides WHERE student_id = ? "
                                          "AND session_id = ? ORDER BY question_id", (student, sid))]
         detail = f"status {item['status']}, job {item['job_key'][:16] or '-'}"
+        if item["penalty"]:
+            detail += f"; late penalty {item['penalty']:g}"
         if kept:
             detail += f"; manual points kept for {', '.join(kept)}"
-        old_total = round(sum(p for p, _, _ in old_scores.values()), 6) if old else None
-        new_total = round(sum(p for p, _, _ in item["scores"].values()), 6)
+        old_total = (round(max(0.0, sum(p for p, _, _ in old_scores.values()) - old[4]), 6)
+                     if old else None)
+        new_total = round(max(0.0, sum(p for p, _, _ in item["scores"].values())
+                              - item["penalty"]), 6)
         self._audit(db, at=at, who=who, action="record", student=student, session=sid,
                     old=old_total, new=new_total, detail=detail)
         return "inserted" if old is None else "updated"
@@ -752,26 +777,49 @@ class Gradebook:
             For an unknown student, session or question, points out of range, or an empty
             ``who``/``why`` (nothing is changed then).
         """
-        who, why = self._who_why(who, why)
-        value = _number(points)
+        return self.set_manual_many([(student, session, question, points, why)], who=who,
+                                    when=when) == 1
+
+    def set_manual_many(self, entries: Iterable, *, who: str, when=None) -> int:
+        """:meth:`set_manual` for many questions at once, in one transaction: either every
+        change is made or, on the first bad entry, none (the ``ValueError`` names it).
+
+        Parameters
+        ----------
+        entries : iterable of (student, session, question, points, why)
+        who : str
+        when : datetime or str, optional
+
+        Returns
+        -------
+        int
+            How many entries changed something (the others already had those points).
+        """
         at = _iso(when)
+        changed = 0
         with self._transaction() as db:
-            st, se, qu, qmax = self._manual_target(db, student, session, question)
-            if value is None or not 0 <= value <= qmax:
-                raise ValueError(f"the points of {se} {qu} must be a number between 0 and "
-                                 f"{qmax:g}, got {clean_text(points, 40)!r}")
-            manual, auto = self._current_points(db, st, se, qu)
-            if manual == value:
-                return False
-            db.execute("INSERT INTO overrides (student_id, session_id, question_id, points, who, "
-                       "why, at) VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT (student_id, session_id, "
-                       "question_id) DO UPDATE SET points = excluded.points, who = excluded.who, "
-                       "why = excluded.why, at = excluded.at", (st, se, qu, value, who, why, at))
-            self._audit(db, at=at, who=who, why=why, action="manual", student=st, session=se,
-                        question=qu, old=manual if manual is not None else auto, new=value,
-                        detail="manual points" + (
-                            "" if auto is None else f" (automatic: {auto:g})"))
-        return True
+            for student, session, question, points, why in entries:
+                who_, why_ = self._who_why(who, why)
+                value = _number(points)
+                st, se, qu, qmax = self._manual_target(db, student, session, question)
+                if value is None or not 0 <= value <= qmax:
+                    raise ValueError(f"the points of {st} in {se} {qu} must be a number between "
+                                     f"0 and {qmax:g}, got {clean_text(points, 40)!r}")
+                manual, auto = self._current_points(db, st, se, qu)
+                if manual == value:
+                    continue
+                db.execute("INSERT INTO overrides (student_id, session_id, question_id, points, "
+                           "who, why, at) VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT (student_id, "
+                           "session_id, question_id) DO UPDATE SET points = excluded.points, "
+                           "who = excluded.who, why = excluded.why, at = excluded.at",
+                           (st, se, qu, value, who_, why_, at))
+                self._audit(db, at=at, who=who_, why=why_, action="manual", student=st,
+                            session=se, question=qu,
+                            old=manual if manual is not None else auto, new=value,
+                            detail="manual points" + (
+                                "" if auto is None else f" (automatic: {auto:g})"))
+                changed += 1
+        return changed
 
     def clear_manual(self, student: str, session: str, question: str, *, who: str, why: str,
                      when=None) -> bool:
@@ -832,17 +880,19 @@ class Gradebook:
         """The rows of :meth:`session_table` for a session and the students already read."""
         sid = info.session_id
         results = {r[0]: r[1:] for r in self._db.execute(
-            "SELECT student_id, status, message, job_key, submitted_at, recorded_at FROM results "
-            "WHERE session_id = ?", (sid,))}
+            "SELECT student_id, status, message, job_key, submitted_at, recorded_at, penalty, late "
+            "FROM results WHERE session_id = ?", (sid,))}
         auto: dict[str, dict] = {}
         for st, qid, points in self._db.execute(
                 "SELECT student_id, question_id, points FROM scores WHERE session_id = ?", (sid,)):
             auto.setdefault(st, {})[qid] = points
         manual: dict[str, dict] = {}
-        for st, qid, points in self._db.execute(
-                "SELECT student_id, question_id, points FROM overrides WHERE session_id = ?",
+        comments: dict[str, dict] = {}
+        for st, qid, points, why in self._db.execute(
+                "SELECT student_id, question_id, points, why FROM overrides WHERE session_id = ?",
                 (sid,)):
             manual.setdefault(st, {})[qid] = points
+            comments.setdefault(st, {})[qid] = why
         ids = [q for q, _ in info.questions]
         rows = []
         for student in students:
@@ -856,11 +906,13 @@ class Gradebook:
                 continue
             points = {q: float(mine[q]) if q in mine else float(auto.get(st, {}).get(q, 0.0))
                       for q in ids}
-            status, message, job_key, submitted, recorded = result or ("manual", "", "", None, None)
+            status, message, job_key, submitted, recorded, penalty, late = (
+                result or ("manual", "", "", None, None, 0.0, ""))
             rows.append(SessionRow(st, student.name, student.email, status, points,
                                    tuple(q for q in ids if q in mine),
-                                   round(sum(points.values()), 6), info.max_points, message,
-                                   job_key, submitted, recorded))
+                                   round(max(0.0, sum(points.values()) - penalty), 6),
+                                   info.max_points, message, job_key, submitted, recorded,
+                                   penalty, late, dict(comments.get(st, {}))))
         return rows
 
     def course_table(self) -> CourseTable:
@@ -897,6 +949,40 @@ class Gradebook:
             total = round(100.0 * num / den, 6) if den > 0 else None
             rows.append(CourseRow(st, student.name, student.email, points, total, missing))
         return CourseTable(sessions, tuple(rows), policy)
+
+    def with_manual_points(self, session_id: str, rows: Iterable) -> list:
+        """``rows`` (result rows of one session) with the manual points of the gradebook:
+        each overridden question gets its manual points and the comment, and the total is
+        recomputed (after the row's ``penalty``). The rows are copies; others pass as they are.
+
+        This is what ``grade --gradebook`` writes into ``grades.csv`` and the feedback
+        pages, so that scores given by hand (:mod:`grader.review`) show there and survive
+        every rerun.
+        """
+        sid = _ident(session_id, "session")
+        manual: dict[str, dict] = {}
+        for st, qid, points, who, why in self._db.execute(
+                "SELECT student_id, question_id, points, who, why FROM overrides "
+                "WHERE session_id = ?", (sid,)):
+            manual.setdefault(st, {})[qid] = (points, who, why)
+        out = []
+        for row in rows:
+            mine = manual.get(row.get("student")) if isinstance(row, dict) else None
+            questions = row.get("questions") if mine else None
+            if not isinstance(questions, dict):
+                out.append(row)
+                continue
+            questions = {qid: dict(item) if isinstance(item, dict) else item
+                         for qid, item in questions.items()}
+            for qid, (points, who, why) in mine.items():
+                if isinstance(questions.get(qid), dict):
+                    questions[qid].update(points=points, message=f"graded by hand ({who}): {why}")
+            row = {**row, "questions": questions}
+            total = sum(_number(item.get("points")) or 0.0 for item in questions.values()
+                        if isinstance(item, dict))
+            row["total"] = round(max(0.0, total - (_number(row.get("penalty")) or 0.0)), 6)
+            out.append(row)
+        return out
 
     def history(self, student: str | None = None) -> list[AuditEntry]:
         """The audit entries (of one student's grades, or all), oldest first."""

@@ -86,11 +86,13 @@ def _show(book: Gradebook, session: str | None, out) -> None:
     if session is not None:
         info = book.session(session)
         ids = [q for q, _ in info.questions]
-        print("\t".join(["student", "name", *ids, "total", "max", "status", "manual"]), file=out)
+        print("\t".join(["student", "name", *ids, "penalty", "total", "max", "status", "manual"]),
+              file=out)
         for row in book.session_table(session):
             print("\t".join([clean_text(row.student), clean_text(row.name),
-                             *(_fmt(row.points[q]) for q in ids), _fmt(row.total),
-                             _fmt(row.max_points), row.status, ",".join(row.manual)]), file=out)
+                             *(_fmt(row.points[q]) for q in ids), _fmt(row.penalty),
+                             _fmt(row.total), _fmt(row.max_points), row.status,
+                             ",".join(row.manual)]), file=out)
         return
     table = book.course_table()
     print("\t".join(["student", "name", *(s.session_id for s in table.sessions), "total %"]),

@@ -1,13 +1,17 @@
 """Reports of a batch, rebuilt from the per-student results: CSV, feedback pages, summary.
 
 - ``grades.csv``: one row per student, sorted by student id; columns ``student``, one per
-  question id (points), ``total``, ``max``, ``status``, ``message``.
-- ``feedback/<key>.html``: points and the message of each question, where ``key`` is
+  question id (points), ``penalty`` (points lost to lateness, :mod:`grader.late`; only when
+  the session has a due date), ``total``, ``max``, ``status``, ``message``.
+- ``feedback/<key>.html``: points and the message of each question (with the rubric of a
+  question graded by hand), and when the work was late, what it cost; ``key`` is
   :func:`grader.intake.file_key` of the row's student id (injective, so two students never
   share a page). The messages come from :mod:`grader.compare` and :mod:`grader.run`, which
   never quote a hidden input or a reference value.
 - ``summary.html``: histogram of the totals and success rate per question, as embedded PNG
   images drawn with matplotlib's Agg renderer (no display needed).
+- ``review/<question>.html`` and ``.csv``: the review sheets of the questions graded by hand
+  (:mod:`grader.review_sheet`), when the session has any.
 
 What is guaranteed, for any list of rows (a row may miss keys, hold numbers where text is
 expected, NaN points, unknown statuses, megabytes of message): the writers never raise
@@ -128,9 +132,11 @@ def canonical_row(session, row) -> dict:
     dict
         ``student`` (cleaned id), ``key`` (:func:`grader.intake.file_key` of the id as
         given, so distinct ids keep distinct pages), ``status`` and ``message`` (cleaned),
-        ``total`` and ``max`` (finite floats), and ``questions``: for every question of
-        ``session``, ``{"points", "max", "message"}`` with finite points and a cleaned
-        message ("not graded" when the row has none). Never raises.
+        ``total`` and ``max`` (finite floats), ``penalty`` (finite, 0 without one) and
+        ``late`` (the lateness message, "" if none; None when the row has no lateness at
+        all), and ``questions``: for every question of ``session``, ``{"points", "max",
+        "message"}`` with finite points and a cleaned message ("not graded" when the row
+        has none). Never raises.
     """
     if isinstance(row, _CanonicalRow):
         return row
@@ -148,9 +154,14 @@ def canonical_row(session, row) -> dict:
         items[question.id] = {"points": _number(item.get("points")),
                               "max": _number(item.get("max", question.points)),
                               "message": _text(item.get("message", ""))}
+    lateness = row.get("late")
+    late_message = None
+    if lateness is not None:
+        late_message = _text(lateness.get("message", "") if isinstance(lateness, dict) else "")
     return _CanonicalRow(student=_text(student, None), key=key, status=_text(row.get("status"), 40),
                          message=_text(row.get("message")), total=_number(row.get("total")),
-                         max=_number(row.get("max", session.max_points)), questions=items)
+                         max=_number(row.get("max", session.max_points)), questions=items,
+                         penalty=max(0.0, _number(row.get("penalty", 0.0))), late=late_message)
 
 
 def _canonical(session, results) -> list[dict]:
@@ -168,10 +179,14 @@ def grades_csv(session, results: list[dict]) -> str:
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
     ids = list(session.ids)
-    writer.writerow([csv_cell(x) for x in ["student", *ids, "total", "max", "status", "message"]])
-    for row in sorted(_canonical(session, results), key=lambda r: (r["student"], r["key"])):
+    rows = _canonical(session, results)
+    late = any(row["late"] is not None for row in rows)
+    writer.writerow([csv_cell(x) for x in ["student", *ids, *(["penalty"] if late else []),
+                                           "total", "max", "status", "message"]])
+    for row in sorted(rows, key=lambda r: (r["student"], r["key"])):
         points = [format_points(row["questions"][q]["points"]) for q in ids]
-        writer.writerow([csv_cell(row["student"]), *points, format_points(row["total"]),
+        penalty = [format_points(row["penalty"])] if late else []
+        writer.writerow([csv_cell(row["student"]), *points, *penalty, format_points(row["total"]),
                          format_points(row["max"]), csv_cell(row["status"]), csv_cell(row["message"])])
     return buffer.getvalue()
 
@@ -206,14 +221,21 @@ def feedback_html(session, row: dict) -> str:
              f" &mdash; {html_text(status)}.</p>"]
     if row["message"]:
         lines.append(f"<p>{html_text(row['message'])}</p>")
+    if row["late"]:
+        cost = f" Penalty: {format_points(row['penalty'])} points." if row["penalty"] else ""
+        lines.append(f"<p><strong>Late work:</strong> {html_text(row['late'])}.{cost}</p>")
     lines.append("<table><tr><th>Question</th><th>Points</th><th>Comment</th></tr>")
     for question in session.questions:
         item = row["questions"][question.id]
         got, full = item["points"], _number(question.points)
         css = "full" if got >= full else ("none" if got <= 0 else "part")
+        rubric = getattr(question, "rubric", None)
+        comment = html_text(item["message"]) + (
+            f'<br><small style="white-space: pre-wrap">Rubric: {html_text(rubric)}</small>'
+            if rubric else "")
         lines.append(f'<tr class="{css}"><td>{html_text(question.id)}</td>'
                      f'<td class="n">{format_points(got)} / {format_points(full)}</td>'
-                     f"<td>{html_text(item['message'])}</td></tr>")
+                     f"<td>{comment}</td></tr>")
     lines.append("</table>")
     return _page(title, "\n".join(lines))
 
@@ -292,3 +314,13 @@ def write_reports(session, results: list[dict], out) -> None:
     for row in rows:
         write_atomically(out / "feedback" / f"{row['key']}.html", feedback_html(session, row))
     write_atomically(out / "summary.html", summary_html(session, rows))
+    if getattr(session, "manual_questions", ()):
+        import sys
+
+        from grader import review, review_sheet
+
+        problems: list[str] = []
+        review_sheet.write_review_sheets(session, results, out, review.names_of(out),
+                                         problems=problems)
+        for problem in problems:
+            print(f"warning: {clean_text(problem)}", file=sys.stderr)

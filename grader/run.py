@@ -502,7 +502,7 @@ def execute(nb, workdir, *, session=None, cell_timeout: float = 60,
         if call_timeout is None:
             call_timeout = min(cell_timeout, extract.DEFAULT_CALL_TIMEOUT)
         request = extract.answers_request(session, nonce, call_timeout=call_timeout)
-        answers_timeout = cell_timeout + call_timeout * len(session.questions)
+        answers_timeout = cell_timeout + call_timeout * len(session.automatic_questions)
     with jail_module.Jail(level, workdir, limits) as jail:
         km = JailedKernelManager(jail)
         client = CappedNotebookClient(

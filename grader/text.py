@@ -18,7 +18,8 @@ Guarantees of :func:`clean_text`, for any input whatsoever (it never raises):
   overrides and isolates, zero-width characters, the byte-order mark, tag characters),
   ``Cs`` (surrogates), ``Zl`` and ``Zp`` (line and paragraph separators), nor any
   noncharacter (``U+FDD0..U+FDEF``, ``U+xxFFFE``, ``U+xxFFFF``); tabs and line breaks
-  become spaces, every other such character becomes ``?``;
+  become spaces (with ``keep_lines``, line breaks become ``\n``), every other such
+  character becomes ``?``;
 - it is at most ``max_length`` characters long.
 """
 
@@ -35,6 +36,7 @@ _BAD_CATEGORIES = frozenset({"Cc", "Cf", "Cs", "Zl", "Zp"})
 # The ASCII part: C0 controls and DEL (the rest of the check needs the Unicode tables).
 _ASCII_UNSAFE = re.compile("[\x00-\x1f\x7f]")
 _SPACES = re.compile("\r\n|[\t\n\r\x0b\x0c\x85\u2028\u2029]")
+_LINE_BREAKS = re.compile("\r\n|[\n\r\x0b\x0c\x85\u2028\u2029]")
 _SURROGATE = re.compile("[\ud800-\udfff]")
 
 
@@ -56,7 +58,7 @@ def _as_str(text) -> str:
             return "?"
 
 
-def clean_text(text, max_length: int | None = MAX_TEXT) -> str:
+def clean_text(text, max_length: int | None = MAX_TEXT, *, keep_lines: bool = False) -> str:
     """``text`` as printable text: controls, escapes and lone surrogates replaced.
 
     Parameters
@@ -65,6 +67,10 @@ def clean_text(text, max_length: int | None = MAX_TEXT) -> str:
         Converted with ``str`` first (an object whose ``str`` fails gives its plain repr).
     max_length : int or None
         Longest result in characters (an ellipsis marks a cut); ``None`` keeps everything.
+    keep_lines : bool
+        Keep the line breaks, each (``\r\n``, ``\r``, a line or paragraph separator...) as
+        one ``\n``, the only control character then left: for multi-line text such as an
+        answer graded by hand (:mod:`grader.manual`).
 
     Returns
     -------
@@ -78,6 +84,9 @@ def clean_text(text, max_length: int | None = MAX_TEXT) -> str:
     limit = None if max_length is None else max(0, int(max_length))
     if limit is not None and len(text) > 2 * limit + 8:
         text = text[:2 * limit + 8]  # cheap first cut; NFC may change the length a little
+    if keep_lines:
+        lines = "\n".join(clean_text(line, None) for line in _LINE_BREAKS.split(text))
+        return _cut(lines, limit)
     text = encodable(text, "?")
     text = unicodedata.normalize("NFC", text)
     text = _SPACES.sub(" ", text)
@@ -85,6 +94,10 @@ def clean_text(text, max_length: int | None = MAX_TEXT) -> str:
         text = _ASCII_UNSAFE.sub("?", text)
     else:
         text = "".join("?" if _is_unsafe(c) else c for c in text)
+    return _cut(text, limit)
+
+
+def _cut(text: str, limit: int | None) -> str:
     if limit is not None and len(text) > limit:
         text = text[:max(0, limit - 1)] + "…" if limit else ""
     return text

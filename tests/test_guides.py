@@ -218,6 +218,17 @@ def test_instructors_guide_commands(tmp_path):
     assert float(rows["bob"][total]) == 0, local                  # the untouched notebook: none
     assert (kit / "graded/H01/feedback/alice.html").is_file()
     assert (kit / "graded/H01-cluster/grades.csv").read_text() == local
+    # The question graded by hand: imported from the filled sheet, kept by the rerun.
+    essays = {line.split(",")[0]: line.split(",") for line in
+              (kit / "graded/H98/grades.csv").read_text().splitlines()}
+    q2 = essays["student"].index("q2")
+    assert (essays["alice"][q2], essays["bob"][q2]) == ("3", "0"), essays
+    assert "clear and complete" in (kit / "graded/H98/feedback/alice.html").read_text()
+    assert (kit / "graded/H98/review/q2.html").is_file()
+    # Late work: copied today, due 2026-01-01, 10% a day capped at 50%: half of H98's 7 points.
+    late = {line.split(",")[0]: line.split(",") for line in
+            (kit / "graded/H98-late/grades.csv").read_text().splitlines()}
+    assert late["alice"][late["student"].index("penalty")] == "3.5", late
 
 
 def test_ci_runs_the_readme_test_command_in_a_fresh_environment():

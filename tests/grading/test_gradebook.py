@@ -293,7 +293,7 @@ def test_a_version_1_database_is_migrated_with_its_data(db):
         assert book.session_table("H01")[0].total == 5
     con = sqlite3.connect(db)
     try:
-        assert con.execute("PRAGMA user_version").fetchone()[0] == gradebook.SCHEMA_VERSION == 3
+        assert con.execute("PRAGMA user_version").fetchone()[0] == gradebook.SCHEMA_VERSION == 4
         assert con.execute("PRAGMA foreign_key_check").fetchall() == []
     finally:
         con.close()
@@ -511,7 +511,7 @@ def test_command_line_end_to_end(tmp_path, capsys, fixture_session):
     assert shown[1] == "101\tAnn Lee\t8.5\t85"
     assert shown[-1] == "weights: H00=2; missing sessions: exclude"
     assert main_gradebook([db, "show", "--session", "H00"]) == 0
-    assert "101\tAnn Lee\t2\t2\t3\t1.5\t8.5\t10\tok\tq3" in capsys.readouterr().out
+    assert "101\tAnn Lee\t2\t2\t3\t1.5\t0\t8.5\t10\tok\tq3" in capsys.readouterr().out
     assert main_gradebook([db, "history", "--student", "101"]) == 0
     history = capsys.readouterr().out
     assert "manual\tprof\t101 H00 q3\t0 -> 3\tregrade request" in history

@@ -110,3 +110,20 @@ def test_clean_tree_survives_deep_values():
         cleaned = cleaned[0]
         depth += 1
     assert cleaned == "…" and depth == MAX_TREE_DEPTH
+
+
+def test_keep_lines_keeps_only_the_line_breaks():
+    text = "one\r\ntwo\rthree\u2029four\x0bfive\tsix\x1b]0;title\x07\u202eend"
+    assert clean_text(text, None, keep_lines=True) == "one\ntwo\nthree\nfour\nfive six?]0;title??end"
+    assert clean_text(text, None) == "one two three four five six?]0;title??end"
+    assert clean_text("a\n" * 50, 10, keep_lines=True) == "a\na\na\na\na…"
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text())
+def test_keep_lines_leaves_no_other_control_character(text):
+    cleaned = clean_text(text, 500, keep_lines=True)
+    cleaned.encode("utf-8")
+    assert len(cleaned) <= 500
+    assert all(c == "\n" or unicodedata.category(c) not in ("Cc", "Cf", "Cs", "Zl", "Zp")
+               for c in cleaned)

@@ -10,8 +10,14 @@ loop on the same kernel (``V = max_a (R + (P_csr @ V).reshape(S, A))``, H times)
    1.5 x the bare CSR loop;
 3. simulation on a sparse MDP S = 10^4: transitions per second, target >= 1e7;
 4. return law with max_atoms = 2000, S = 20, real rewards, H = 100: target under 5 s and a
-   certified W1 bound at most 1% of the range of the return;
-5. two cases of the issue that ran out of memory before: optimize_threshold on the windy hike
+   certified W1 bound at most 1% of the range of the return; beside it, the measured W1 to the
+   exact law (H = 10, where the exact law fits) and to 10^6 simulated returns (H = 100), with the
+   sampling noise of the latter (W1 between two samples of 10^6); both must be below the bound;
+5. optimize_threshold and optimize_cvar with max_atoms: the windy hike S = 763, H = 50 (integer
+   rewards: the budget is not needed, the result must be the exact one; target under 10 s and
+   4 GiB) and real rewards S = 20, H = 100 (where the exact planners raise), with time, peak
+   traced memory and the proven error (threshold shift D, CVaR error bound);
+6. two cases of the issue that ran out of memory before: optimize_threshold on the windy hike
    S = 763, H = 50, and simulate n = 10^6, H = 100 (returns only).
 Times are the minimum over repeats (the machine is shared).
 """
@@ -24,10 +30,12 @@ import tracemalloc
 
 import numpy as np
 
+from course.distribution import Distribution
 from course.dp import backward_induction
 from course.examples.windy_hike import windy_hike
 from course.laws import return_distribution
 from course.mdp import FiniteMDP
+from course.memory_planning import ThresholdSolution, optimize_cvar, optimize_threshold
 from course.simulate import simulate
 
 
@@ -120,6 +128,18 @@ def bench_simulate(rng):
           f"{n * H / lean:.3g} transitions/s (returns only) (target >= 1e7); mean return {traj.returns.mean():.4f}")
 
 
+def measured_w1(law, mdp, policy, n, seed):
+    """W1 of ``law`` to the empirical law of n simulated returns, and the noise floor of that W1.
+
+    The noise floor is the W1 between two independent samples of n returns: the measured W1 is
+    within W1(exact, sample) of the true one, and that term is about the floor divided by sqrt 2.
+    """
+    one = simulate(mdp, policy, n, seed, returns_only=True).returns
+    two = simulate(mdp, policy, n, seed + 1, returns_only=True).returns
+    first = Distribution.from_samples(one)
+    return law.wasserstein1(first), first.wasserstein1(Distribution.from_samples(two))
+
+
 def bench_law(rng):
     S, A, K, H, budget = 20, 2, 3, 100, 2000
     mdp = random_sparse(rng, S, A, K, H)
@@ -129,12 +149,56 @@ def bench_law(rng):
     print(f"return law S={S} A={A} H={H} real rewards, max_atoms={budget}: {seconds:6.3f} s (target < 5 s), "
           f"{len(law)} atoms, certified W1 bound {law.w1_bound:.3g} = {100 * law.w1_bound / span:.3f}% of "
           f"the range {span:.3g} of the return (target <= 1%)")
+    # measured W1 beside the bound: to the exact law where it fits (H = 10: 2.5e5 exact atoms), else to a sample
+    H_short = 10
+    short = mdp.replace(horizon=H_short)
+    exact = return_distribution(short, policy[:H_short])
+    approx = return_distribution(short, policy[:H_short], max_atoms=budget)
+    true = approx.wasserstein1(exact)
+    print(f"  H={H_short} ({len(exact)} exact atoms): measured W1 to the exact law {true:.3g} | certified bound "
+          f"{approx.w1_bound:.3g} | bound / measured {approx.w1_bound / true:5.2f}x | below: {true <= approx.w1_bound}")
+    n = 10 ** 6
+    seconds, (w1, floor) = best_time(lambda: measured_w1(law, mdp, policy, n, 11), repeat=1)
+    print(f"  H={H}: measured W1 to {n} simulated returns {w1:.3g} (sampling noise floor: W1 between two "
+          f"samples {floor:.3g}) | certified bound {law.w1_bound:.3g} | bound / measured {law.w1_bound / w1:5.2f}x | "
+          f"below: {w1 <= law.w1_bound} ({seconds:.1f} s to simulate)")
+
+
+def planner_error(sol) -> str:
+    """The proven error of a budgeted planner's solution, also as a share of the range of the sums."""
+    if isinstance(sol, ThresholdSolution):
+        name, bound, span = "threshold shift D", sol.threshold_shift, np.ptp(sol.sums[-1])
+    else:
+        name, bound, span = "CVaR error bound", sol.error_bound, np.ptp(sol.candidates)
+    return f"{name} {bound:.3g} ({100 * bound / max(float(span), 1e-300):.2f}% of the range of the final sums)"
+
+
+def bench_planners(rng):
+    """optimize_threshold and optimize_cvar within an atom budget, beside the exact planners."""
+    hike = windy_hike(20, 40, p=0.1, H=50)  # S = 763, sparse, integer rewards: the budget is not needed
+    real = random_sparse(rng, 20, 2, 3, 100)
+    u_real = float(backward_induction(real).value)  # the probability of reaching the best mean
+    cases = [("optimize_threshold(u=1)", "windy hike", hike, lambda m, **kw: optimize_threshold(m, 1.0, **kw), 2000),
+             ("optimize_cvar(0.1)", "windy hike", hike, lambda m, **kw: optimize_cvar(m, 0.1, **kw), 2000),
+             (f"optimize_threshold(u={u_real:.1f})", "real rewards", real,
+              lambda m, **kw: optimize_threshold(m, u_real, **kw), 2000),
+             ("optimize_cvar(0.1)", "real rewards", real, lambda m, **kw: optimize_cvar(m, 0.1, **kw), 200)]
+    for name, label, mdp, solve, budget in cases:
+        seconds, sol = best_time(lambda: solve(mdp, max_atoms=budget), repeat=1)
+        peak = peak_bytes(lambda: solve(mdp, max_atoms=budget))
+        try:
+            exact_s, exact = best_time(lambda: solve(mdp), repeat=1)
+            exact_text = (f"exact {exact_s:6.3f} s, ratio {seconds / exact_s:5.2f}x, "
+                          f"same value: {exact.value == sol.value}")
+        except ValueError as err:
+            exact_text = f"exact raises: {str(err)[:62]}..."
+        print(f"{name} {label} S={mdp.n_states} H={mdp.horizon} max_atoms={budget}: {seconds:6.3f} s, peak traced "
+              f"{gib(peak)} | {exact_text} | value {sol.value:.4f}, {planner_error(sol)}")
+    print("  (targets: S=763 H=50 under 10 s and 4 GiB)")
 
 
 def bench_former_failures():
     """Cases of the issue that ran out of memory with dense kernels only."""
-    from course.risk_planning import optimize_threshold
-
     mdp = windy_hike(20, 40, p=0.1, H=50)  # S = 763, sparse by default from 400 states on
     seconds, sol = best_time(lambda: optimize_threshold(mdp, 1.0), repeat=1)
     peak = peak_bytes(lambda: optimize_threshold(mdp, 1.0))
@@ -155,6 +219,7 @@ def main():
     bench_random_sparse(rng)
     bench_simulate(rng)
     bench_law(rng)
+    bench_planners(rng)
     bench_former_failures()
     print(f"process peak resident memory: {gib(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)}")
 

@@ -10,7 +10,8 @@ from .dp import backward_induction, evaluate, occupation_measures, state_margina
 from .laws import exponential_moments, moments, return_distribution
 from .mdp import FiniteMDP
 from .policies import count_deterministic_markov
-from .risk_planning import entropic_backward_induction, entropic_front, optimize_cvar, optimize_threshold
+from .memory_planning import optimize_cvar, optimize_threshold
+from .risk_planning import entropic_backward_induction, entropic_front
 from .simulate import simulate
 
 __all__ = [

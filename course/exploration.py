@@ -214,7 +214,7 @@ def evaluate_batch(mdp: FiniteMDP, policies) -> np.ndarray:
     ndarray, shape (R, H+1, S)
         ``V[i, t, s]``, the expected reward-to-go of policy i from state s at time t.
     """
-    H, S, A = mdp.horizon, mdp.n_states, mdp.n_actions
+    H, S = mdp.horizon, mdp.n_states
     pi = _randomized(policies, mdp)
     R = pi.shape[0]
     V = np.zeros((R, H + 1, S))

@@ -27,8 +27,8 @@ follows the order of the states) draws the same next states from the same unifor
 Which algorithms use only this interface (so never form an S x A x S array on a sparse MDP):
 ``course.dp`` (evaluate, backward_induction, bellman_backup, state_marginals,
 occupation_measures), ``course.simulate``, ``course.laws`` (return laws, the atom budget,
-moments, exponential moments), ``course.risk_planning`` (entropic planning and front,
-optimize_threshold, optimize_cvar), ``course.td``, ``course.montecarlo``,
+moments, exponential moments), ``course.risk_planning`` (entropic planning and front),
+``course.memory_planning`` (optimize_threshold, optimize_cvar), ``course.td``, ``course.montecarlo``,
 ``course.exploration.evaluate_batch`` and ``epsilon_greedy_q_learning``, ``course.approximation``,
 ``course.regularized``, ``course.policy_gradient`` and ``course.gym``.  The others need dense
 arrays by nature and read ``mdp.P`` / ``mdp.r``: ``course.discounted`` and

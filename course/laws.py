@@ -213,36 +213,55 @@ def _law_step(mdp: FiniteMDP, t: int, pi_t: np.ndarray, support: np.ndarray, pro
     return new_support, new_probs, cost
 
 
+def budget_runs(support: np.ndarray, mass: np.ndarray, max_atoms: int) -> np.ndarray:
+    """Cut sorted atoms into at most ``max_atoms`` runs of neighbours, the runs of the budget.
+
+    The runs have equal measure under :math:`\\sqrt{f}\\,dx`, where f is the density of
+    ``mass`` (with cells of width w(x), merging each run into one atom moves about
+    :math:`\\int f w / 4` of mass times distance, which for a given number of cells is smallest
+    when w is proportional to :math:`f^{-1/2}`: the optimal cell density of a quantizer for
+    the L1 cost); the local density at atom k is ``mass[k]`` over its spacing.
+
+    Parameters
+    ----------
+    support : ndarray, shape (G,)
+        Strictly increasing, G >= 2.
+    mass : ndarray, shape (G,)
+        Nonnegative mass of each atom.
+    max_atoms : int
+
+    Returns
+    -------
+    ndarray of int, shape (G,)
+        The run of each atom: nondecreasing, from 0, each value taken, at most
+        ``max_atoms - 1``.
+    """
+    spacing = np.empty(support.size)
+    spacing[1:-1] = (support[2:] - support[:-2]) / 2
+    spacing[0], spacing[-1] = support[1] - support[0], support[-1] - support[-2]
+    weight = np.sqrt(mass * spacing)
+    before = np.cumsum(weight) - weight / 2
+    cell = np.minimum((before * (max_atoms / weight.sum())).astype(np.int64), max_atoms - 1)
+    return np.cumsum(np.r_[True, cell[1:] != cell[:-1]]) - 1
+
+
 def _compress(support: np.ndarray, probs: np.ndarray, max_atoms: int):
     """Merge neighbouring atoms of a shared support until at most ``max_atoms`` remain.
 
-    The atoms are cut into at most ``max_atoms`` runs of consecutive atoms, of equal measure
-    under :math:`\\sqrt{f}\\,dx`, where f is the density of the total mass over the states (with
-    cells of width w(x), the cost is about :math:`\\int f w / 4`, which for a given number of
-    cells is smallest when w is proportional to :math:`f^{-1/2}`).  Each run becomes one atom at
-    its mean under the total mass.
+    The atoms are cut into the runs of :func:`budget_runs` under the total mass over the
+    states, and each run becomes one atom at its mean under the total mass.
 
     Returns
     -------
     support (G',), probs (S, G') with G' <= max_atoms, and cost (S,): for each state, the sum
     of mass times distance moved, a transport plan between its law before and after.
     """
-    G = support.size
     S = probs.shape[0]
-    if G <= max_atoms:
+    if support.size <= max_atoms:
         return support, probs, np.zeros(S)
     total = probs.sum(axis=0)
-    # companding: cells of equal measure under sqrt(density) dx, the optimal cell density of a
-    # quantizer for the L1 cost; the local density at atom k is total[k] / spacing[k]
-    spacing = np.empty(G)
-    spacing[1:-1] = (support[2:] - support[:-2]) / 2
-    spacing[0], spacing[-1] = support[1] - support[0], support[-1] - support[-2]
-    weight = np.sqrt(total * spacing)
-    before = np.cumsum(weight) - weight / 2
-    cell = np.minimum((before * (max_atoms / weight.sum())).astype(np.int64), max_atoms - 1)
-    new_group = np.r_[True, cell[1:] != cell[:-1]]
-    starts = np.flatnonzero(new_group)
-    group = np.cumsum(new_group) - 1
+    group = budget_runs(support, total, max_atoms)
+    starts = np.flatnonzero(np.r_[True, group[1:] != group[:-1]])
     first = support[starts]
     offset = support - first[group]
     mass = np.add.reduceat(total, starts)

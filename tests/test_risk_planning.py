@@ -23,10 +23,10 @@ from course.distribution import Distribution
 from course.dp import backward_induction, evaluate
 from course.mdp import FiniteMDP
 from course.policies import HistoryPolicy
-from course.risk_planning import (CvarSolution, EntropicSolution, FrontPiece, RewardSumPolicy,
-                                  ThresholdSolution, entropic_backward_induction, entropic_evaluate,
-                                  entropic_front, entropic_policy_value, optimize_cvar,
-                                  optimize_threshold)
+from course.memory_planning import (CvarSolution, RewardSumPolicy, ThresholdSolution,
+                                    optimize_cvar, optimize_threshold)
+from course.risk_planning import (EntropicSolution, FrontPiece, entropic_backward_induction,
+                                  entropic_evaluate, entropic_front, entropic_policy_value)
 from course.simulate import simulate
 
 

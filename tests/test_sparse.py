@@ -4,8 +4,8 @@ Every algorithm that takes a FiniteMDP is run on the dense and the sparse storag
 MDPs; results must agree (exactly where the computation is the same, within rounding where
 sums are taken in another order).  Also: the successor-list constructor and its errors, the
 dense views of a sparse MDP and their size limit, the memory options of simulate and
-backward_induction, and the certified Wasserstein-1 bound of the atom budget of
-return_distribution.
+backward_induction, the certified Wasserstein-1 bound of the atom budget of
+return_distribution, and the atom budget of the threshold and CVaR planners.
 """
 
 from __future__ import annotations
@@ -126,8 +126,8 @@ def test_return_laws_and_moments_agree(case):
 @settings(max_examples=10, deadline=None)
 @given(dense_and_sparse(max_S=3, max_H=3))
 def test_risk_planning_agrees(case):
-    from course.risk_planning import (entropic_backward_induction, entropic_evaluate, entropic_front,
-                                      optimize_cvar, optimize_threshold)
+    from course.memory_planning import optimize_cvar, optimize_threshold
+    from course.risk_planning import entropic_backward_induction, entropic_evaluate, entropic_front
 
     dense, sparse, policy, _ = case
     a, b = entropic_backward_induction(dense, -1.0), entropic_backward_induction(sparse, -1.0)
@@ -139,6 +139,30 @@ def test_risk_planning_agrees(case):
     u = float(backward_induction(dense).value)
     assert optimize_threshold(sparse, u).value == pytest.approx(optimize_threshold(dense, u).value, abs=1e-12)
     assert optimize_cvar(sparse, 0.5).value == pytest.approx(optimize_cvar(dense, 0.5).value, rel=1e-12, abs=1e-12)
+
+
+@settings(max_examples=15, deadline=None)
+@given(dense_and_sparse(max_S=4, max_H=4), st.integers(1, 30))
+def test_risk_planning_within_an_atom_budget_agrees(case, K):
+    from course.memory_planning import optimize_cvar, optimize_threshold
+
+    dense, sparse, _, _ = case
+    u = float(backward_induction(dense).value)
+    a, b = optimize_threshold(dense, u, max_atoms=K), optimize_threshold(sparse, u, max_atoms=K)
+    # the same candidate sums, hence the same kept sums, merges and bound
+    assert b.threshold_shift == a.threshold_shift
+    for x, y in zip(a.sums, b.sums):
+        np.testing.assert_array_equal(y, x)
+    assert b.value == pytest.approx(a.value, abs=1e-12)
+    for x, y in zip(a.V, b.V):
+        np.testing.assert_allclose(y, x, atol=1e-12)
+    c, d = optimize_cvar(dense, 0.3, max_atoms=K), optimize_cvar(sparse, 0.3, max_atoms=K)
+    assert d.error_bound == c.error_bound
+    assert d.value == pytest.approx(c.value, rel=1e-12, abs=1e-12)
+    np.testing.assert_allclose(d.objective, c.objective, rtol=1e-12, atol=1e-12)
+    # the policies of both act alike on the same trajectories
+    seed = int(K)
+    assert np.array_equal(simulate(dense, a.policy, 50, seed).actions, simulate(sparse, b.policy, 50, seed).actions)
 
 
 def test_learning_algorithms_draw_the_same_samples():

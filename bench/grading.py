@@ -15,6 +15,13 @@ Three figures for the same ``--copies`` notebooks (copies of a session's solutio
    instead of a local pool (same machine, same parallelism; the cluster's start-up is not
    timed, its workers' first imports are).
 
+With ``--variants``, instead: the cost of per-student variants (``grader.variants``), on the
+fixture session H97 (or ``--session``, which must declare variants): ``--copies`` students graded
+on one variant (no secret) and on their own variants (with a secret), the references cached:
+grading itself should cost the same; and the references from an empty cache, for the
+default variant alone and for every student's variant as the batch computes them: one
+solution run per distinct variant, shared by the jobs, and nothing else.
+
 Printed: total and per-notebook seconds, grading per notebook relative to bare execution
 (target at most 1.25 with one job) and the throughput of two jobs relative to one (target at
 least 1.7 on a two-core machine), and how much parallelism the machine offers at the time
@@ -79,11 +86,11 @@ def parallelism() -> float:
 
 
 def grade(session_dir: Path, key: str, submissions: Path, out: Path, jobs: int,
-          scheduler: str | None = None) -> float:
+          scheduler: str | None = None, extra=()) -> float:
     """Seconds for one run of the grading command line (``--force``: everything is graded)."""
     where = ["--scheduler", scheduler] if scheduler else ["--jobs", str(jobs)]
     command = [sys.executable, "-m", "grader", "grade", key, str(submissions), "--out", str(out),
-               *where, "--force", "--solutions", str(session_dir)]
+               *where, "--force", "--solutions", str(session_dir), *extra]
     start = time.perf_counter()
     done = subprocess.run(command, capture_output=True, text=True, cwd=REPO)
     elapsed = time.perf_counter() - start
@@ -100,7 +107,12 @@ def main() -> None:
                         help="a session source notebook (default: the grader's fixture)")
     parser.add_argument("--cluster", action="store_true",
                         help="also grade on a local Dask cluster of two one-thread workers")
+    parser.add_argument("--variants", action="store_true",
+                        help="time a class on its own variants against a class on one")
     args = parser.parse_args()
+    if args.variants:
+        return variants_bench(args.session if args.session != DEFAULT_SOURCE else VARIANT_SOURCE,
+                              args.copies)
 
     from grader import authoring, sandbox
 
@@ -150,6 +162,73 @@ def main() -> None:
         print(f"{'grade --scheduler (2 x 1)':28}{t_dask:9.2f}{t_dask / n:16.3f}{t_dask / t_bare:8.2f}"
               f"   ({t_dask / t_two:.2f} x --jobs 2; same grades.csv)")
     print(f"(two CPU-bound processes on this machine right now: {spare:.2f} x the throughput of one)")
+
+
+VARIANT_SOURCE = REPO / "tests" / "fixtures" / "session" / "solutions" / "shop.ipynb"
+
+
+def variants_bench(source: Path, copies: int, jobs: int = 2) -> None:
+    """Print the cost of grading ``copies`` students on their own variants (module docstring)."""
+    import json
+
+    from grader import authoring, variants
+
+    session = authoring.load_session(source)
+    if not session.variants:
+        raise SystemExit(f"{source} declares no variants")
+    with tempfile.TemporaryDirectory(prefix="variants-bench-") as tmp:
+        root = Path(tmp)
+        solutions = root / "solutions"
+        solutions.mkdir()
+        shutil.copy(source, solutions / source.name)
+        submissions = root / "submissions"
+        submissions.mkdir()
+        ids = [f"student{i:03d}" for i in range(copies)]
+        for sid in ids:
+            shutil.copy(source, submissions / f"{sid}.ipynb")
+        secret = root / "secret"
+        secret.write_text(variants.new_secret() + "\n")
+        distinct = {json.dumps(variants.variant_of(variants.personal_code(
+            secret.read_text().strip(), sid), session.session_id, session.variants),
+            sort_keys=True) for sid in ids}
+
+        run = (solutions, session.session_id, submissions)
+        mine = ("--secret", str(secret))
+        t_one = grade(*run, root / "one", jobs)                  # warms the default's reference
+        t_own = grade(*run, root / "own", jobs, extra=mine)      # warms every variant's
+        t_one = min(t_one, grade(*run, root / "one", jobs))
+        t_own = min(t_own, grade(*run, root / "own", jobs, extra=mine))
+        graded = (root / "own" / "grades.csv").read_text()
+        t_ref1, t_refs = references_time(session, secret.read_text().strip(), ids, jobs)
+    v = len(distinct)
+    full = graded.count(f",{session.max_points:g},{session.max_points:g},ok,")
+    expected = v * t_ref1 / min(jobs, v)
+    print(f"session {session.session_id} ({session.name}), {copies} students, {v} distinct "
+          f"variants, --jobs {jobs}; {full}/{copies} graded full marks on their own variant")
+    print(f"grading, references cached: one variant {t_one:.2f} s, own variants {t_own:.2f} s: "
+          f"{t_own / t_one:.2f} x   (target about 1: no cost beyond the references)")
+    print(f"references from a cold cache: one run {t_ref1:.2f} s; {v} variants {t_refs:.2f} s, "
+          f"where {v} runs shared by {min(jobs, v)} jobs would take {expected:.2f} s: ratio "
+          f"{t_refs / expected:.2f}   (target about 1: one run per variant, no more)")
+
+
+def references_time(session, secret: str, ids: list, jobs: int) -> tuple[float, float]:
+    """Seconds for the reference of the default variant, and for those of every student's
+    variant (computed as the batch does, in ``jobs`` processes), from empty caches."""
+    from grader import batch, intake, sandbox, variants
+
+    settings = batch.Settings(60.0, None, sandbox.Limits(), sandbox.resolve_level("auto"),
+                              intake.MAX_BYTES)
+    found = [intake.Submission(sid, None) for sid in ids]
+    plans = ({e.key: variants.defaults(session.variants) for e in found},
+             batch.variant_plan(session, found, secret))
+    times = []
+    for plan in plans:
+        with tempfile.TemporaryDirectory(prefix="references-") as cache:
+            start = time.perf_counter()
+            batch.variant_references(session, settings, plan, cache, None, jobs, found)
+            times.append(time.perf_counter() - start)
+    return times[0], times[1]
 
 
 @contextlib.contextmanager

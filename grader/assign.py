@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import json
 import re
 import sys
 from pathlib import Path
@@ -28,6 +29,7 @@ from pathlib import Path
 import nbformat
 from nbformat import v4
 
+from grader import variants
 from grader.authoring import (MANUAL_PROMPT, Session, grader_metadata, load_session, mask_magics,
                               solution_blocks)
 from grader.report import write_atomically
@@ -123,10 +125,15 @@ def _manual_cell(cell, question, index: int, metadata: dict):
     return v4.new_code_cell(source, id=question.id, metadata=metadata)
 
 
-def student_notebook(session: Session):
-    """Build the student notebook of ``session`` (a new ``NotebookNode``; the source is untouched)."""
+def student_notebook(session: Session, code: str | None = None):
+    """Build the student notebook of ``session`` (a new ``NotebookNode``; the source is untouched).
+
+    With variants (:mod:`grader.variants`), the variant cell derives the student's parameters
+    from their personal code; ``code`` writes that code into it (a personalized notebook).
+    """
     questions = {q.id: q for q in session.questions}
-    reserved = {SETUP_CELL_ID} | set(questions) | {f"{qid}-check" for qid in questions}
+    reserved = ({SETUP_CELL_ID, variants.CELL_ID} | set(questions)
+                | {f"{qid}-check" for qid in questions})
     used = set(reserved)
     cells = []
     for index, cell in enumerate(session.notebook.cells):
@@ -135,7 +142,12 @@ def student_notebook(session: Session):
             continue
         question = questions.get(meta.get("id")) if meta else None
         metadata = _kept_metadata(cell)
-        if question is not None and not question.automatic:
+        if variants.is_variant_cell(cell):
+            metadata["grader"], metadata["deletable"] = {variants.CELL_KEY: True}, False
+            cells.append(v4.new_code_cell(
+                variants.student_cell_source(session.session_id, session.variants, code),
+                id=variants.CELL_ID, metadata=metadata))
+        elif question is not None and not question.automatic:
             cells.append(_manual_cell(cell, question, index, metadata))
         elif cell.cell_type != "code":
             new = copy.deepcopy(cell)
@@ -173,9 +185,9 @@ def student_notebook(session: Session):
     return nb
 
 
-def render(session: Session) -> str:
+def render(session: Session, code: str | None = None) -> str:
     """The exact text of the student notebook (nbformat JSON plus a trailing newline)."""
-    text = nbformat.writes(student_notebook(session), version=4)
+    text = nbformat.writes(student_notebook(session, code), version=4)
     return text if text.endswith("\n") else text + "\n"
 
 
@@ -212,6 +224,69 @@ def check(source_path: str | Path, out_path: str | Path) -> bool:
         return False
 
 
+#: The public type of a question, and the answer types (grader.extract) that have it.
+_TYPES = {"float": ("float", "int"), "int": ("int",), "bool": ("bool",), "str": ("str",),
+          "array": ("array",), "policy": ("array",), "distribution": ("distribution",)}
+
+
+def check_variants(session: Session, count: int = 3, cache_dir=None) -> list[str]:
+    """Run the solution on the default variant and ``count`` others; the problems found.
+
+    Each variant's references must be computed without error (every question answered, the
+    solution scoring full marks against itself), each value answer of the type its question
+    declares, and the variants must not all give the same answers. An empty list means all
+    is well.
+    """
+    from grader import batch
+
+    if not session.variants:
+        return []
+    from grader import intake, sandbox
+
+    settings = batch.Settings(60.0, None, sandbox.Limits(), sandbox.resolve_level("auto"),
+                              intake.MAX_BYTES)
+    samples = [variants.defaults(session.variants)] + [
+        variants.variant_of(variants.personal_code("sample variants", f"student {k}"),
+                            session.session_id, session.variants) for k in range(count)]
+    problems, seen = [], set()
+    for values in samples:
+        try:
+            answers, _ = batch.reference_answers(session, settings, cache_dir, None, values)
+        except batch.GradingError as exc:
+            problems.append(f"variant {values}: {exc}")
+            continue
+        for q in session.automatic_questions:
+            declared = q.public.get("type")
+            got = answers[q.id].get("type")
+            if q.kind == "value" and declared in _TYPES and got not in _TYPES[declared]:
+                problems.append(f"variant {values}: {q.id} is a {got}, not a {declared}")
+        seen.add(json.dumps(answers, sort_keys=True))
+    if len(seen) == 1 and len(samples) > 1:
+        problems.append(f"the {len(samples)} variants tried all give the same answers: the "
+                        "parameters change nothing graded")
+    return problems
+
+
+def personalized(source_path, roster, secret_path, out_dir) -> list[Path]:
+    """Write one student notebook per student of ``roster`` into ``out_dir``, each with its
+    personal code (``<id>.ipynb``, :func:`grader.intake.file_key` of the id)."""
+    from grader.gradebook import read_roster
+    from grader.intake import file_key
+
+    session = load_session(source_path)
+    if not session.variants:
+        raise ValueError(f"{source_path} declares no variants (course.variants): the same "
+                         "notebook serves every student")
+    secret = variants.read_secret(secret_path)
+    written = []
+    for student in read_roster(roster):
+        code = variants.personal_code(secret, student["id"])
+        path = Path(out_dir) / f"{file_key(student['id'])}.ipynb"
+        write_atomically(path, render(session, code))
+        written.append(path)
+    return written
+
+
 def default_out_path(source_path: str | Path) -> Path:
     """``notebooks/<name>.ipynb`` next to the folder holding the source."""
     source_path = Path(source_path)
@@ -236,21 +311,45 @@ def main_assign(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None,
                         help="where to write (default: notebooks/<name>.ipynb next to solutions/)")
     parser.add_argument("--check", action="store_true",
-                        help="write nothing; exit 1 if the student notebook is out of date")
+                        help="write nothing; exit 1 if the student notebook is out of date (and, "
+                             "with variants, if the solution fails on a sample of them)")
+    parser.add_argument("--variants", type=int, default=3, metavar="N",
+                        help="with --check: variants tried besides the default (default 3)")
+    parser.add_argument("--students", type=Path, default=None, metavar="ROSTER",
+                        help="write one personalized notebook per student of this roster CSV "
+                             "into --out (a folder); needs --secret")
+    parser.add_argument("--secret", type=Path, default=None, metavar="FILE",
+                        help="the course secret (python -m grader variants secret)")
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:
         return 0 if exc.code == 0 else 2
+    if args.students is not None:
+        if args.secret is None or args.out is None:
+            print("error: --students needs --secret FILE and --out FOLDER", file=sys.stderr)
+            return 2
+        try:
+            written = personalized(args.source, args.students, args.secret, args.out)
+        except (ValueError, OSError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print(f"wrote {len(written)} personalized notebook(s) into {args.out}")
+        return 0
     out = args.out if args.out is not None else default_out_path(args.source)
     try:
         if args.check:
-            if check(args.source, out):
-                print(f"{out} is up to date with {args.source}")
-                return 0
-            state = "is out of date with" if out.exists() else "is missing for"
-            command = f"python -m grader assign {args.source}" + ("" if args.out is None else f" --out {out}")
-            print(f"{out} {state} {args.source}: run `{command}`", file=sys.stderr)
-            return 1
+            if not check(args.source, out):
+                state = "is out of date with" if out.exists() else "is missing for"
+                command = f"python -m grader assign {args.source}" + ("" if args.out is None else f" --out {out}")
+                print(f"{out} {state} {args.source}: run `{command}`", file=sys.stderr)
+                return 1
+            problems = check_variants(load_session(args.source), args.variants)
+            for problem in problems:
+                print(f"variants: {problem}", file=sys.stderr)
+            if problems:
+                return 1
+            print(f"{out} is up to date with {args.source}")
+            return 0
         assign(args.source, out)
     except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -4,7 +4,8 @@ A session source ``solutions/<name>.ipynb`` is an ordinary notebook with three k
 annotations (``docs/authoring.md`` explains them with an example):
 
 - notebook metadata ``course = {"session": "H01", "name": "bakery"}``, with optionally
-  ``"late"``: the due date and late policy (:mod:`grader.late`);
+  ``"late"``: the due date and late policy (:mod:`grader.late`), and ``"variants"``: the
+  parameters drawn per student (:mod:`grader.variants`), with their one variant cell;
 - *question cells*: code cells whose metadata ``grader`` holds ``id``, ``kind``
   (``"value"`` or ``"function"``), ``name``, ``points`` and optionally ``tolerance`` and
   ``public``; or markdown or code cells of kind ``"manual"`` (graded by hand from a review
@@ -115,6 +116,9 @@ class Session:
     late : dict or None
         The due date and late policy of the metadata ``course.late`` (checked by
         :func:`grader.late.make_policy`), None when the session states none.
+    variants : dict or None
+        The variant parameters of the metadata ``course.variants`` (checked by
+        :func:`grader.variants.check_spec`), None when every student has the same numbers.
     """
 
     session_id: str
@@ -124,6 +128,7 @@ class Session:
     notebook: Any = field(compare=False, repr=False)
     path: Path | None = field(default=None, compare=False)
     late: dict | None = field(default=None, compare=False)
+    variants: dict | None = field(default=None, compare=False)
 
     @property
     def ids(self) -> tuple[str, ...]:
@@ -446,6 +451,12 @@ def _parse(nb, path) -> Session:
         if not isinstance(late, dict):
             raise ValueError("notebook metadata course.late must be a dict (see grader.late)")
         make_policy(late)
+    variants = course.get("variants")
+    if variants is not None:
+        from grader.variants import check_spec
+
+        check_spec(variants)
+    variant_cells = []
     questions, hidden = {}, {}
     for index, cell in enumerate(nb.cells):
         meta = grader_metadata(cell)
@@ -454,6 +465,12 @@ def _parse(nb, path) -> Session:
             raise ValueError(f"{where}: grader metadata must be a dict")
         if "setup" in meta or "check" in meta:
             raise ValueError(f"{where}: a generated self-check cell; is this a student notebook?")
+        if "variant" in meta:
+            if meta != {"variant": True} or cell.cell_type != "code":
+                raise ValueError(f"{where}: the variant cell is a code cell whose grader metadata "
+                                 "is exactly {'variant': true}")
+            variant_cells.append(where)
+            continue
         question = None
         if cell.cell_type != "code":
             if BEGIN_MARKER in cell.source or END_MARKER in cell.source:
@@ -495,6 +512,11 @@ def _parse(nb, path) -> Session:
             if question.name and other.name == question.name:
                 raise ValueError(f"{where}: questions {other.id} and {question.id} both grade {question.name!r}")
         questions[question.id] = question
+    if variants is not None and len(variant_cells) != 1:
+        raise ValueError(f"course.variants needs exactly one variant cell (grader metadata "
+                         f"{{'variant': true}}), found {len(variant_cells)}")
+    if variants is None and variant_cells:
+        raise ValueError(f"{variant_cells[0]}: a variant cell, but no course.variants")
     if not questions:
         raise ValueError("no question cells (code cells with grader metadata id/kind/name/points)")
     for qid, (where, _) in hidden.items():
@@ -514,7 +536,7 @@ def _parse(nb, path) -> Session:
 
     digest = hashlib.sha256(nbformat.writes(nb).encode("utf-8")).hexdigest()
     return Session(session_id, name, tuple(final), digest, nb, None if path is None else Path(path),
-                   None if late is None else dict(late))
+                   None if late is None else dict(late), None if variants is None else dict(variants))
 
 
 def load_session(path: str | Path) -> Session:

@@ -55,7 +55,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from grader import intake, late, manual, report
+from grader import intake, late, manual, report, variants
 from grader import sandbox as jail_module
 from grader.files import remove_tree
 from grader.text import clean_tree
@@ -213,11 +213,13 @@ def sources_fingerprint(package) -> str:
     return digest.hexdigest()
 
 
-def reference_answers(session, settings: Settings, cache_dir=None, workroot=None) -> tuple[dict, str]:
+def reference_answers(session, settings: Settings, cache_dir=None, workroot=None,
+                      variant: dict | None = None) -> tuple[dict, str]:
     """The reference answers of ``session`` and their key, computed once and cached.
 
     The solution notebook runs like any submission (``workroot``: where its work folder is
-    made, default the temporary folder).
+    made, default the temporary folder); with ``variant`` (parameter values, see
+    :mod:`grader.variants`), on those values: each variant has its own answers and key.
 
     Raises
     ------
@@ -228,19 +230,23 @@ def reference_answers(session, settings: Settings, cache_dir=None, workroot=None
     from grader import compare, extract
 
     key = _digest(RESULT_SCHEMA, session.source_hash, extract.extraction_fingerprint(),
-                  settings.fingerprint(), library_fingerprint())
+                  settings.fingerprint(), library_fingerprint(),
+                  "" if variant is None else json.dumps(variant, sort_keys=True))
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir(session)
     path = cache / f"reference-{session.session_id}-{key[:24]}.json"
     cached = _read_json(path)
     if isinstance(cached, dict) and cached.get("key") == key:
         return cached["answers"], key
-    result, answers, _, _ = run_with_retries(session.notebook, session, settings, workroot)
+    notebook = session.notebook if variant is None else variants.bind_notebook(session.notebook,
+                                                                               variant)
+    result, answers, _, _ = run_with_retries(notebook, session, settings, workroot)
     broken = [f"{qid} ({a.get('message', '')})" for qid, a in answers.items()
               if a.get("type") in ("missing", "error")]
     if broken:
         detail = f" (run: {result.status}, {result.message})" if result.status != "ok" else ""
         raise GradingError(f"the solution notebook of {session.session_id} does not answer "
-                           f"{'; '.join(broken)}{detail}")
+                           f"{'; '.join(broken)}{detail}"
+                           + ("" if variant is None else f" in the variant {variant}"))
     for question in session.automatic_questions:
         points, message = compare.score(question, answers[question.id], answers[question.id])
         if points != question.points:
@@ -343,12 +349,42 @@ def compute_row(student: str, nb, note: str, job_key: str, session, reference: d
                          result.isolation, questions, result.seconds, attempts)
         if session.manual_questions:
             row["answers"] = manual.answers_of(result.nb, session)
+        flags = _other_variants(session, questions, answers, reference.get(OTHERS, ()))
+        if flags:
+            row["flags"] = flags
         return row
     except Exception as exc:  # one submission must never stop the batch
         return ungraded_row(session, student, job_key, "error",
                             f"not graded yet: the grader failed on this submission "
                             f"({type(exc).__name__}); rerun to grade it", settings.isolation,
                             transient=True)
+
+
+#: Key of a reference (never a question id) holding the other variants' answers of a batch:
+#: ``[[student ids], {question id: answer}]`` for each, to tell whose numbers a wrong answer is.
+OTHERS = "@other variants"
+
+
+def _other_variants(session, questions: dict, answers: dict, others) -> list[str]:
+    """For each value question scored below full, the students whose variant it answers."""
+    from grader import compare
+
+    flags = []
+    for question in session.automatic_questions:
+        if question.kind != "value" or questions[question.id]["points"] >= question.points:
+            continue
+        owners = []
+        for students, theirs in others:
+            try:
+                if question.id in theirs and compare.score(
+                        question, answers[question.id], theirs[question.id])[0] >= question.points:
+                    owners += students
+            except (ValueError, TypeError, KeyError):
+                continue
+        if owners:
+            flags.append(f"{question.id} is the answer of the variant of {', '.join(owners[:3])}"
+                         + (f" and {len(owners) - 3} more" if len(owners) > 3 else ""))
+    return flags
 
 
 def write_row(results_dir, key: str, row: dict) -> dict:
@@ -474,7 +510,7 @@ def grade_folder(session, submissions, out, *, jobs: int | None = None,
                  limits: jail_module.Limits | None = None, sandbox: str = "auto",
                  force: bool = False, cache_dir=None, progress: bool = True,
                  max_bytes: int = intake.MAX_BYTES, scheduler: str | None = None,
-                 students=None, late_policy=None) -> list[dict]:
+                 students=None, late_policy=None, secret: str | None = None) -> list[dict]:
     """Grade every submission of ``submissions`` for ``session`` into ``out``.
 
     Parameters
@@ -511,6 +547,11 @@ def grade_folder(session, submissions, out, *, jobs: int | None = None,
         Address of a Dask scheduler (``tcp://host:8786``): run the submissions on its
         workers (:mod:`grader.cluster`) instead of local processes. The reference answers
         are still computed here, and every result file is written here.
+    secret : str, optional
+        The course secret (:mod:`grader.variants`): with it, each student of a session with
+        variants is graded on their own variant (derived from their id), the references
+        being computed once per variant, in parallel, and a wrong answer that is another
+        student's is flagged. Without it, everyone is graded on the default variant.
     late_policy : grader.late.LatePolicy, optional
         The due date and late policy (default: the session's own, if it states one). Each
         row then gets its ``penalty`` and ``late`` (:func:`grader.late.apply`), from the
@@ -550,23 +591,81 @@ def grade_folder(session, submissions, out, *, jobs: int | None = None,
     if late_policy is None and session.late is not None:
         late_policy = late.make_policy(session.late)
     with _exclusive(out / ".batch.lock"), _runner(scheduler, jobs) as graded:
+        plan = variant_plan(session, found, secret)
         rows = _grade_locked(session, found, out, results_dir, settings, graded, force, only,
-                             cache_dir, progress)
-        rows = _with_lateness(session, rows, submissions, late_policy, results_dir)
+                             cache_dir, progress, plan, jobs, secret)
+        rows = _settle(session, rows, submissions, late_policy, results_dir, plan)
         report.write_reports(session, rows, out)
         return rows
 
 
-def _with_lateness(session, graded: list, folder, policy, results_dir) -> list:
+def _carried_code(nb, entry, codes: dict) -> str:
+    """What to say when a personalized notebook carries another student's code ("" if not)."""
+    carried = variants.code_in(nb)
+    if carried is None or not codes or carried == codes.get(entry.student):
+        return ""
+    owner = next((student for student, code in codes.items() if code == carried), None)
+    return ("the notebook was personalized for " + (f"student {owner}" if owner else
+                                                   "a student not in this batch")
+            + "; graded on its owner's own variant")
+
+
+def variant_plan(session, found: list, secret: str | None) -> dict:
+    """``{submission key: parameter values}`` of each submission's owner (None: no variants)."""
+    if not session.variants:
+        return {entry.key: None for entry in found}
+    if secret is None:
+        default = variants.defaults(session.variants)
+        return {entry.key: default for entry in found}
+    return {entry.key: variants.variant_of(variants.personal_code(secret, entry.student),
+                                           session.session_id, session.variants)
+            for entry in found}
+
+
+def _variant_key(values) -> str:
+    return "" if values is None else json.dumps(values, sort_keys=True)
+
+
+def variant_references(session, settings: Settings, plan: dict, cache_dir, workroot,
+                       jobs: int, found=()) -> dict:
+    """``{variant key: (reference, reference key)}`` for every variant of ``plan``, computed in
+    ``jobs`` processes when there are several (each is cached, see :func:`reference_answers`).
+
+    With several variants each reference also holds, under :data:`OTHERS`, the value answers
+    of the other variants and whose they are.
+    """
+    distinct = {_variant_key(v): v for v in plan.values()} or {"": None}
+    if len(distinct) == 1:
+        (key, values), = distinct.items()
+        return {key: reference_answers(session, settings, cache_dir, workroot, values)}
+    with _pool(min(jobs, len(distinct))) as pool:
+        running = {key: pool.submit(reference_answers, session, settings, cache_dir, workroot,
+                                    values) for key, values in distinct.items()}
+        done = {key: future.result() for key, future in running.items()}
+    owners: dict[str, list] = {}
+    for entry in found:
+        owners.setdefault(_variant_key(plan.get(entry.key)), []).append(entry.student)
+    value_ids = [q.id for q in session.automatic_questions if q.kind == "value"]
+    out = {}
+    for key, (answers, reference_key) in done.items():
+        others = [[owners.get(other, []), {q: theirs[q] for q in value_ids}]
+                  for other, (theirs, _) in done.items() if other != key]
+        out[key] = ({**answers, OTHERS: others}, reference_key)
+    return out
+
+
+def _settle(session, graded: list, folder, policy, results_dir, plan: dict) -> list:
     """The rows of ``graded`` (``(submission, row)`` pairs) with the lateness of each
-    submission under ``policy`` (none when None), their result files rewritten where it
-    changed."""
+    submission under ``policy`` (none when None) and the variant it was graded on, their
+    result files rewritten where it changed."""
     times = late.submission_times(folder) if policy is not None else {}
     settled = []
     for entry, row in graded:
         try:
-            base = {k: v for k, v in row.items() if k not in ("penalty", "late")}
+            base = {k: v for k, v in row.items() if k not in ("penalty", "late", "variant")}
             base["total"] = round(sum(q["points"] for q in base["questions"].values()), 6)
+            if plan.get(entry.key) is not None:
+                base["variant"] = plan[entry.key]
             if policy is not None and entry.path is not None:
                 when, source = times.get(entry.student) or (late.file_time(entry.path), "file")
                 new = late.apply(base, late.assess(policy, when, session.max_points, source))
@@ -657,7 +756,7 @@ def _job_key(digest: str, problem: str, reference_key: str, settings: Settings,
 
 
 def _grade_locked(session, found, out, results_dir, settings, graded, force, only, cache_dir,
-                  progress):
+                  progress, plan, jobs, secret=None):
     """The body of :func:`grade_folder`, run while holding the output folder's lock."""
     from tqdm import tqdm
 
@@ -665,7 +764,10 @@ def _grade_locked(session, found, out, results_dir, settings, graded, force, onl
     for stale in results_dir.glob(".*.tmp"):
         stale.unlink(missing_ok=True)
     remove_tree(out / WORK_FOLDER)  # left by a killed batch, whatever a notebook put there
-    reference, reference_key = reference_answers(session, settings, cache_dir, out / WORK_FOLDER)
+    references = variant_references(session, settings, plan, cache_dir, out / WORK_FOLDER, jobs,
+                                    found)
+    codes = ({entry.student: variants.personal_code(secret, entry.student) for entry in found}
+             if secret is not None and session.variants else {})
     intake_key = _intake_fingerprint()
     rows: dict[str, dict] = {}
     tasks = []
@@ -677,6 +779,8 @@ def _grade_locked(session, found, out, results_dir, settings, graded, force, onl
                 if isinstance(previous, dict):
                     rows[entry.key] = previous  # not asked for: kept as it is
                 continue
+            values = plan.get(entry.key)
+            reference, reference_key = references[_variant_key(values)]
             if entry.problem:
                 digest, problem = "", entry.problem
             else:
@@ -696,7 +800,11 @@ def _grade_locked(session, found, out, results_dir, settings, graded, force, onl
                 rows[entry.key] = write_row(results_dir, entry.key, ungraded_row(
                     session, entry.student, job_key, "invalid", read.error, level))
             else:
-                tasks.append((entry.student, entry.key, read.nb, read.note, job_key, session,
+                note, nb = read.note, read.nb
+                if values is not None:
+                    note = "; ".join(filter(None, [note, _carried_code(read.nb, entry, codes)]))
+                    nb = variants.bind_notebook(read.nb, values)
+                tasks.append((entry.student, entry.key, nb, note, job_key, session,
                               reference, settings, str(results_dir)))
         except Exception as exc:  # intake must not raise; if it ever does, only this row fails
             rows[entry.key] = write_row(results_dir, entry.key, ungraded_row(

@@ -96,6 +96,9 @@ def _grade_parser() -> argparse.ArgumentParser:
                              "row is kept")
     parser.add_argument("--gradebook", type=Path, default=None,
                         help="SQLite gradebook of the course to record the grades into")
+    parser.add_argument("--secret", type=Path, default=None, metavar="FILE",
+                        help="the course secret: grade each student on their own variant "
+                             "(sessions with course.variants)")
     late = parser.add_argument_group("late work (given, they replace the session's course.late)")
     late.add_argument("--due", default=None, metavar="TIME",
                       help="due date, ISO 8601 (2026-10-05T23:59:00+02:00)")
@@ -164,7 +167,7 @@ def _collected(args, session):
 
 def main_grade(argv: list[str]) -> int:
     """The ``grade`` command; returns the exit status."""
-    from grader import batch
+    from grader import batch, variants
 
     parser = _grade_parser()
     try:
@@ -186,14 +189,18 @@ def main_grade(argv: list[str]) -> int:
         return usage_error(f"submissions {args.submissions} do not exist")
     try:
         policy = _late_policy(args, session)
+        secret = None if args.secret is None else variants.read_secret(args.secret)
         folder = _collected(args, session)
     except ValueError as exc:
         return usage_error(str(exc))
+    if session.variants and secret is None:
+        print(f"warning: {session.session_id} gives each student a variant, but no --secret "
+              "was given: every student is graded on the default variant", file=sys.stderr)
     try:
         results = batch.grade_folder(session, folder, args.out, jobs=args.jobs,
                                      cell_timeout=args.timeout, sandbox=args.sandbox,
                                      force=args.force, scheduler=args.scheduler,
-                                     students=args.student, late_policy=policy)
+                                     students=args.student, late_policy=policy, secret=secret)
     except ValueError as exc:  # a --student that handed nothing in
         return usage_error(str(exc))
     except (batch.GradingError, RuntimeError, OSError) as exc:
@@ -249,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point: dispatch to ``assign`` or ``grade``; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     skip_unused_import_cost()
-    commands = ("assign", "grade", "gradebook", "review", "similarity")
+    commands = ("assign", "grade", "gradebook", "review", "similarity", "variants")
     if not argv or argv[0] not in commands:
         print("usage: python -m grader {assign,grade,gradebook,similarity} ...\n"
               "  assign SOURCE [--check]   write or check the student notebook\n"
@@ -258,10 +265,11 @@ def main(argv: list[str] | None = None) -> int:
               "        [--roster CSV] [--layout auto|moodle|canvas|plain] [--student ID]...\n"
               "        [--gradebook DB]\n"
               "        [--due TIME] [--late-policy none|penalty|refuse] [--penalty-per-day P]\n"
-              "        [--penalty-cap P] [--deadline TIME] [--timezone ZONE]\n"
+              "        [--penalty-cap P] [--deadline TIME] [--timezone ZONE] [--secret FILE]\n"
               "  gradebook DB {record|show|set|unset|weights|policy|roster|history|export} ...\n"
               "  review {sheet OUT SOURCE | import CSV... --gradebook DB --who NAME}\n"
-              "  similarity SESSION SUBMISSIONS --out FILE [--top N]",
+              "  similarity SESSION SUBMISSIONS --out FILE [--top N]\n"
+              "  variants {secret --out FILE | codes ROSTER --secret FILE --out CSV | show SOURCE}",
               file=sys.stderr)
         return 0 if argv[:1] in (["-h"], ["--help"]) else 2
     command, rest = argv[0], argv[1:]
@@ -277,6 +285,10 @@ def main(argv: list[str] | None = None) -> int:
         from grader.review import main_review
 
         return main_review(rest)
+    if command == "variants":
+        from grader.variants import main_variants
+
+        return main_variants(rest)
     if command == "similarity":
         from grader.similarity import main_similarity
 

@@ -128,8 +128,10 @@ def task_json(task, shared: dict | None = None) -> str:
     student, key, nb, note, job_key, session, reference, settings, _ = task
     if shared is None:
         shared = shared_part(session, reference, settings)
+    own = {} if reference is shared["reference"] or reference == shared["reference"] else {
+        "reference": reference}  # a variant of its own (grader.variants)
     return json.dumps({**shared, "student": student, "key": key, "job_key": job_key,
-                       "note": note, "notebook": nb}, ensure_ascii=False)
+                       "note": note, "notebook": nb, **own}, ensure_ascii=False)
 
 
 def shared_part(session, reference: dict, settings) -> dict:
@@ -205,8 +207,11 @@ def _row_problem(row: dict, session, student: str, job_key: str, isolation: str)
     from grader.run import STATUSES
 
     keys = set(row)
-    if not batch.ROW_KEYS <= keys or not keys <= batch.ROW_KEYS | {"transient", "answers"}:
+    if not batch.ROW_KEYS <= keys or not keys <= batch.ROW_KEYS | {"transient", "answers", "flags"}:
         return "unexpected keys"
+    if "flags" in row and not (isinstance(row["flags"], list)
+                               and all(isinstance(f, str) for f in row["flags"])):
+        return "wrong flags"
     manual_ids = {q.id for q in session.manual_questions}
     if "answers" in row and not (isinstance(row["answers"], dict)
                                  and set(row["answers"]) == manual_ids):

@@ -2,7 +2,9 @@
 
 - ``grades.csv``: one row per student, sorted by student id; columns ``student``, one per
   question id (points), ``penalty`` (points lost to lateness, :mod:`grader.late`; only when
-  the session has a due date), ``total``, ``max``, ``status``, ``message``.
+  the session has a due date), ``total``, ``max``, ``status``, ``message``, and ``flags``
+  (a wrong answer that is another student's variant's, :mod:`grader.variants`; only when
+  some row has one).
 - ``feedback/<key>.html``: points and the message of each question (with the rubric of a
   question graded by hand), and when the work was late, what it cost; ``key`` is
   :func:`grader.intake.file_key` of the row's student id (injective, so two students never
@@ -161,7 +163,17 @@ def canonical_row(session, row) -> dict:
     return _CanonicalRow(student=_text(student, None), key=key, status=_text(row.get("status"), 40),
                          message=_text(row.get("message")), total=_number(row.get("total")),
                          max=_number(row.get("max", session.max_points)), questions=items,
-                         penalty=max(0.0, _number(row.get("penalty", 0.0))), late=late_message)
+                         penalty=max(0.0, _number(row.get("penalty", 0.0))), late=late_message,
+                         flags=_text("; ".join(_text(f, 300) for f in row.get("flags", [])
+                                               if isinstance(row.get("flags"), list))),
+                         variant=_variant_text(row.get("variant")))
+
+
+def _variant_text(values) -> str:
+    """``p = 0.2, H = 10`` for a row's variant ("" without one)."""
+    if not isinstance(values, dict):
+        return ""
+    return _text(", ".join(f"{_text(k, 40)} = {_text(repr(v), 40)}" for k, v in values.items()))
 
 
 def _canonical(session, results) -> list[dict]:
@@ -181,13 +193,16 @@ def grades_csv(session, results: list[dict]) -> str:
     ids = list(session.ids)
     rows = _canonical(session, results)
     late = any(row["late"] is not None for row in rows)
+    flags = any(row["flags"] for row in rows)
     writer.writerow([csv_cell(x) for x in ["student", *ids, *(["penalty"] if late else []),
-                                           "total", "max", "status", "message"]])
+                                           "total", "max", "status", "message",
+                                           *(["flags"] if flags else [])]])
     for row in sorted(rows, key=lambda r: (r["student"], r["key"])):
         points = [format_points(row["questions"][q]["points"]) for q in ids]
         penalty = [format_points(row["penalty"])] if late else []
         writer.writerow([csv_cell(row["student"]), *points, *penalty, format_points(row["total"]),
-                         format_points(row["max"]), csv_cell(row["status"]), csv_cell(row["message"])])
+                         format_points(row["max"]), csv_cell(row["status"]), csv_cell(row["message"]),
+                         *([csv_cell(row["flags"])] if flags else [])])
     return buffer.getvalue()
 
 
@@ -221,6 +236,8 @@ def feedback_html(session, row: dict) -> str:
              f" &mdash; {html_text(status)}.</p>"]
     if row["message"]:
         lines.append(f"<p>{html_text(row['message'])}</p>")
+    if row["variant"]:
+        lines.append(f"<p>Graded on your own parameters: {html_text(row['variant'])}.</p>")
     if row["late"]:
         cost = f" Penalty: {format_points(row['penalty'])} points." if row["penalty"] else ""
         lines.append(f"<p><strong>Late work:</strong> {html_text(row['late'])}.{cost}</p>")

@@ -229,6 +229,13 @@ def test_instructors_guide_commands(tmp_path):
     late = {line.split(",")[0]: line.split(",") for line in
             (kit / "graded/H98-late/grades.csv").read_text().splitlines()}
     assert late["alice"][late["student"].index("penalty")] == "3.5", late
+    # Variants: each personalized notebook, graded with the secret, gets full marks.
+    shop = (kit / "graded/H97/grades.csv").read_text().splitlines()
+    assert [line.split(",")[4] for line in shop[1:]] == ["6", "6"], shop
+    assert "Graded on your own parameters" in (kit / "graded/H97/feedback/1001.html").read_text()
+    code = next(line.split(",")[3] for line in (kit / "codes.csv").read_text().splitlines()
+                if line.startswith("1001,"))
+    assert f"code={code!r}" in (kit / "personal/H97/1001.ipynb").read_text()
 
 
 def test_ci_runs_the_readme_test_command_in_a_fresh_environment():

@@ -42,6 +42,11 @@ risk q, so that, where the level alpha is not a value of the CDF of W,
 
 :func:`cvar_gradient` estimates it from samples (with the sample value at risk) and
 :func:`exact_cvar_gradient` computes it from the exact law of the return.
+
+:func:`gradient_ascent` runs one ascent; :func:`gradient_ascent_runs` runs several at once
+(other step sizes, seeds, baselines or levels), vectorized over the runs, each with the same
+random numbers and the same result as its single run: an interactive figure that shows many
+runs computes them in one call.
 """
 
 from __future__ import annotations
@@ -58,11 +63,12 @@ from .dp import _q_unmasked, evaluate, occupation_measures
 from .kernels import kernel_rows
 from .laws import return_distribution
 from .mdp import FiniteMDP
-from .simulate import simulate
+from .simulate import RowSampler, inverse_cdf_table, sample_rows, simulate
 
 __all__ = ["softmax_policy", "policy_value", "policy_cvar", "exact_gradient", "expected_utility_gradient",
            "exact_cvar_gradient", "GradientEstimate", "reinforce_gradient", "cvar_gradient",
-           "AscentResult", "gradient_ascent", "BASELINES", "ESTIMATORS", "MAX_EXACT_ENTRIES"]
+           "AscentResult", "gradient_ascent", "AscentRuns", "gradient_ascent_runs", "BASELINES", "ESTIMATORS",
+           "MAX_EXACT_ENTRIES"]
 
 #: Baselines accepted by :func:`reinforce_gradient` (an (H, S) or (H+1, S) array is accepted too).
 BASELINES = ("none", "value", "mean")
@@ -237,28 +243,14 @@ def expected_utility_gradient(mdp: FiniteMDP, theta, utility: Callable[[np.ndarr
     if not callable(utility):
         raise ValueError("utility must be a callable mapping an array of returns to an array")
     H, S, A = mdp.horizon, mdp.n_states, mdp.n_actions
-    support = np.zeros(1)
+    lattice, support = _partial_sums(mdp)
     mass = mdp.mu[:, None].copy()                       # P(S_t = s, C_t = support[k]), (S, K)
-    masses, columns = [], []
-    for t in range(H):
-        K = support.size
-        # the kernel as rows (S, A, L) of next states: L = S on a dense MDP, its successor
-        # lists on a sparse one (course.kernels.kernel_rows)
-        succ, P_t, r_t = kernel_rows(mdp, t)
-        if P_t.size * K > MAX_EXACT_ENTRIES:
-            raise ValueError(f"too many distinct partial sums of rewards ({K} at t={t}) for the exact "
-                             f"gradient; use a sampled estimator")
-        valid = mdp.allowed[t][:, :, None] & (P_t > 0)   # transitions that can happen, (S, A, L)
-        sums = np.asarray(r_t)[valid][:, None] + support[None, :]
-        support_next, index = merge_close_values(sums.ravel())
-        col = np.zeros(P_t.shape + (K,), dtype=np.int64)
-        col[valid] = index.reshape(-1, K)
+    masses = []
+    for t, (succ, P_t, col, target, K_next) in enumerate(lattice):
         flow = (pi[t][:, :, None] * P_t)[..., None] * mass[:, None, None, :]       # (S, A, L, K)
-        target = np.asarray(succ)[..., None] * support_next.size + col
-        mass_next = np.bincount(target.ravel(), weights=flow.ravel(), minlength=S * support_next.size)
+        mass_next = np.bincount(target.ravel(), weights=flow.ravel(), minlength=S * K_next)
         masses.append(mass)
-        columns.append(col)
-        support, mass = support_next, mass_next.reshape(S, support_next.size)
+        mass = mass_next.reshape(S, K_next)
     try:
         final = np.asarray(utility(support.copy()), dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -269,12 +261,46 @@ def expected_utility_gradient(mdp: FiniteMDP, theta, utility: Callable[[np.ndarr
     U = np.broadcast_to(final, (S, support.size))
     grad = np.empty((H, S, A))
     for t in range(H - 1, -1, -1):
-        succ, P_t, _ = kernel_rows(mdp, t)
-        Q = np.einsum("xas,xask->xak", P_t, U[np.asarray(succ)[..., None], columns[t]])  # (S, A, K)
+        succ, P_t, col = lattice[t][:3]
+        Q = np.einsum("xas,xask->xak", P_t, U[np.asarray(succ)[..., None], col])  # (S, A, K)
         U_t = np.einsum("xa,xak->xk", pi[t], Q)
         grad[t] = pi[t] * np.einsum("xk,xak->xa", masses[t], Q - U_t[:, None, :])
         U = U_t
     return grad
+
+
+def _partial_sums(mdp: FiniteMDP, runs: int = 1):
+    """What :func:`expected_utility_gradient` computes before the policy enters: the supports.
+
+    Returns ``(lattice, support)``: ``lattice[t] = (succ, P_t, col, target, K_next)`` with the
+    kernel's rows ``succ, P_t`` (S, A, L) (:func:`course.kernels.kernel_rows`), the index
+    ``col[s, a, l, k]`` in the support of :math:`C_{t+1}` of ``support_t[k] + r_t(s, a, succ)``,
+    the flat index ``target = succ * K_next + col`` of the pair (next state, next partial sum) and
+    the size ``K_next`` of that support; ``support`` is the support of :math:`C_H = W_H`.  None
+    of it depends on the policy, so that several policies can share it.
+
+    Raises ValueError when a temporary of ``runs`` policies would exceed ``MAX_EXACT_ENTRIES``.
+    """
+    support = np.zeros(1)
+    lattice = []
+    for t in range(mdp.horizon):
+        K = support.size
+        # the kernel as rows (S, A, L) of next states: L = S on a dense MDP, its successor
+        # lists on a sparse one (course.kernels.kernel_rows)
+        succ, P_t, r_t = kernel_rows(mdp, t)
+        if runs * P_t.size * K > MAX_EXACT_ENTRIES:
+            raise ValueError(f"too many distinct partial sums of rewards ({K} at t={t}) for the exact "
+                             f"gradient" + (f" of {runs} policies at once" if runs > 1 else "")
+                             + "; use a sampled estimator" + (" or fewer runs" if runs > 1 else ""))
+        valid = mdp.allowed[t][:, :, None] & (P_t > 0)   # transitions that can happen, (S, A, L)
+        sums = np.asarray(r_t)[valid][:, None] + support[None, :]
+        support_next, index = merge_close_values(sums.ravel())
+        col = np.zeros(P_t.shape + (K,), dtype=np.int64)
+        col[valid] = index.reshape(-1, K)
+        target = np.asarray(succ)[..., None] * support_next.size + col
+        lattice.append((succ, P_t, col, target, support_next.size))
+        support = support_next
+    return lattice, support
 
 
 def exact_cvar_gradient(mdp: FiniteMDP, theta, alpha) -> np.ndarray:
@@ -569,3 +595,282 @@ def gradient_ascent(mdp: FiniteMDP, steps: int, step_size: float, theta0=None, e
         theta += float(step_size) * g
         record(k + 1)
     return AscentResult(theta, softmax_policy(theta, mdp.allowed), values, cvars)
+
+
+# ---------------------------------------------------------------------------- many runs at once
+
+@dataclass(frozen=True)
+class AscentRuns:
+    """Result of :func:`gradient_ascent_runs`: R runs of :func:`gradient_ascent`, stacked.
+
+    Attributes
+    ----------
+    theta : ndarray, shape (R, H, S, A)
+        Final parameters of each run.
+    policy : ndarray, shape (R, H, S, A)
+        Final softmax policies.
+    values : ndarray, shape (R, steps+1)
+        Exact mean return of every iterate of every run (the learning curves).
+    cvars : ndarray, shape (R, steps+1) or None
+        Exact CVaR of every iterate at the run's level alpha, when alpha was given.
+    """
+
+    theta: np.ndarray
+    policy: np.ndarray
+    values: np.ndarray
+    cvars: np.ndarray | None
+
+    def __len__(self) -> int:
+        return self.values.shape[0]
+
+    def __getitem__(self, r: int) -> AscentResult:
+        """Run r as the :class:`AscentResult` that :func:`gradient_ascent` returns."""
+        return AscentResult(self.theta[r], self.policy[r], self.values[r],
+                            None if self.cvars is None else self.cvars[r])
+
+
+def _per_run(value, what: str) -> list | None:
+    """``value`` as a list of per-run values when it is a sequence (a string is one value), else None."""
+    if isinstance(value, (str, bytes, np.random.Generator, np.random.SeedSequence)) or np.ndim(value) == 0:
+        return None
+    values = list(value)
+    if not values:
+        raise ValueError(f"{what} must not be an empty sequence")
+    return values
+
+
+def _evaluate_runs(mdp: FiniteMDP, pi: np.ndarray) -> np.ndarray:
+    """:func:`course.dp.evaluate` of R policies (R, H, S, A) at once: values (R, H+1, S)."""
+    R, H, S = pi.shape[0], mdp.horizon, mdp.n_states
+    V = np.zeros((R, H + 1, S))
+    for t in range(H - 1, -1, -1):
+        q = mdp.expect(t, V[:, t + 1].T)                 # (S, A, R): one product for all the runs
+        q += mdp.expected_reward[t][:, :, None]
+        np.einsum("rsa,sar->rs", pi[:, t], q, out=V[:, t])
+    return V
+
+
+def _exact_gradient_runs(mdp: FiniteMDP, pi: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """:func:`exact_gradient` of R policies at once, given their values V (R, H+1, S)."""
+    R, H, S, A = pi.shape
+    grad = np.empty((R, H, S, A))
+    m = np.broadcast_to(mdp.mu, (R, S))                 # law of S_t, (R, S)
+    for t in range(H):
+        d = m[:, :, None] * pi[:, t]                    # occupation measure d_t(s, a), (R, S, A)
+        q = mdp.expect(t, V[:, t + 1].T)                # (S, A, R)
+        q += mdp.expected_reward[t][:, :, None]
+        grad[:, t] = d * (np.moveaxis(q, -1, 0) - V[:, t][:, :, None])
+        if t + 1 < H:                                   # the next law: d pushed through the kernel
+            succ, P_t = mdp.successors(t)
+            flat = (np.arange(R)[:, None, None, None] * S + succ[None]).ravel()
+            m = np.bincount(flat, weights=(d[..., None] * P_t[None]).ravel(), minlength=R * S).reshape(R, S)
+    return grad
+
+
+def _forward_runs(mdp: FiniteMDP, pi: np.ndarray, lattice):
+    """The forward pass of :func:`expected_utility_gradient` for R policies (R, H, S, A) at once.
+
+    Returns the laws ``masses[t]`` (R, S, K_t) of the pairs (S_t, C_t), t < H, and the law
+    (R, K_H) of the return :math:`W_H = C_H` on the final support of :func:`_partial_sums`.
+    """
+    R, S = pi.shape[0], mdp.n_states
+    mass = np.broadcast_to(mdp.mu[:, None], (R, S, 1))
+    masses = []
+    for t, (succ, P_t, col, target, K_next) in enumerate(lattice):
+        flow = (pi[:, t][..., None] * P_t)[..., None] * mass[:, :, None, None, :]     # (R, S, A, L, K)
+        flat = (np.arange(R).reshape(R, 1, 1, 1, 1) * (S * K_next) + target[None]).ravel()
+        masses.append(mass)
+        mass = np.bincount(flat, weights=flow.ravel(), minlength=R * S * K_next).reshape(R, S, K_next)
+    return masses, mass.sum(axis=1)
+
+
+def _utility_gradient_runs(pi: np.ndarray, lattice, masses, final: np.ndarray) -> np.ndarray:
+    """The backward pass of :func:`expected_utility_gradient` for R policies; ``final`` (R, K) is u_r(support)."""
+    R, H, S, A = pi.shape
+    U = np.broadcast_to(final[:, None, :], (R, S, final.shape[1]))
+    grad = np.empty((R, H, S, A))
+    for t in range(H - 1, -1, -1):
+        succ, P_t, col = lattice[t][:3]
+        Q = np.einsum("xal,rxalk->rxak", P_t, U[:, np.asarray(succ)[..., None], col])   # (R, S, A, K)
+        U_t = np.einsum("rxa,rxak->rxk", pi[:, t], Q)
+        grad[:, t] = pi[:, t] * np.einsum("rxk,rxak->rxa", masses[t], Q - U_t[:, :, None, :])
+        U = U_t
+    return grad
+
+
+def _simulate_runs(mdp: FiniteMDP, pi: np.ndarray, counts: np.ndarray, gens: list):
+    """Trajectories of R policies, ``counts[r]`` of them for run r, drawn as :func:`simulate` draws.
+
+    Run r takes its uniforms from its own generator in the order of :func:`course.simulate.simulate`
+    (the start, then the action and the transition of each step), so its trajectories are the ones
+    ``simulate(mdp, pi[r], counts[r], gens[r])`` would give.  Returns ``owner`` (N,), the run of each
+    trajectory, and time-major ``states`` (H+1, N), ``actions`` and ``rewards`` (H, N).
+    """
+    R, H, S, A = pi.shape
+    draws = np.concatenate([g.random((2 * H + 1, int(k))) for g, k in zip(gens, counts)], axis=1)
+    owner = np.repeat(np.arange(R), counts)
+    N = owner.size
+    states = np.empty((H + 1, N), dtype=np.int64)
+    actions = np.empty((H, N), dtype=np.int64)
+    rewards = np.empty((H, N))
+    states[0] = sample_rows(inverse_cdf_table(mdp.mu[None]), np.zeros(N, dtype=np.int64), draws[0])
+    cum = inverse_cdf_table(pi)                         # the tables simulate builds, one per run
+    for t in range(H):
+        actions[t] = RowSampler(cum[:, t].reshape(R * S, A)).draw(owner * S + states[t], draws[1 + 2 * t])
+        states[t + 1], rewards[t] = mdp.sampler(t).sample(states[t] * A + actions[t], draws[2 + 2 * t])
+    return owner, states, actions, rewards
+
+
+def _score_means(pi: np.ndarray, owner, counts, states, actions, w) -> np.ndarray:
+    """The ``gradient`` of :func:`_score_average` for every run at once; w is (H, N)."""
+    R, H, S, A = pi.shape
+    ks = (owner[None, :] * H + np.arange(H)[:, None]) * S + states[:H]     # (H, N) index of (r, t, S_t)
+    ksa = ks * A + actions
+    by_sa = np.bincount(ksa.ravel(), weights=w.ravel(), minlength=R * H * S * A).reshape(R, H, S, A)
+    by_s = np.bincount(ks.ravel(), weights=w.ravel(), minlength=R * H * S).reshape(R, H, S, 1)
+    return (by_sa - pi * by_s) / counts[:, None, None, None]
+
+
+def gradient_ascent_runs(mdp: FiniteMDP, steps: int, step_size, theta0=None, estimator="exact",
+                         n=1000, rng=None, baseline="value", alpha=None) -> AscentRuns:
+    """Several runs of :func:`gradient_ascent`, computed together and vectorized over the runs.
+
+    Each of ``step_size``, ``n``, ``rng``, ``baseline`` and ``alpha`` is either one value, shared
+    by all the runs, or a sequence with one value per run (all the sequences have the same length
+    R, the number of runs).  Run r is ``gradient_ascent(mdp, steps, step_size[r], theta0,
+    estimator, n[r], rng[r], baseline[r], alpha[r])``: it draws the same random numbers from its
+    own generator, in the same order, so it has the same trajectories and the same result, up to
+    the rounding of sums that are taken for all the runs at once (about 1e-15 relative).  One call
+    for R runs costs a few times a single run, instead of R times.
+
+    Parameters
+    ----------
+    mdp : FiniteMDP
+    steps : int
+    step_size : float or sequence of floats
+    theta0 : array_like, shape (H, S, A) or (R, H, S, A), optional
+    estimator : {"exact", "reinforce", "cvar", "cvar_exact"}
+        As in :func:`gradient_ascent` (a callable is not accepted here).
+    n : int or sequence of ints
+        Trajectories per step of each run (sampled estimators).
+    rng : seed or Generator, or a sequence of them
+        One per run for the sampled estimators: a generator cannot be shared by several runs
+        (each draws from its own); a single seed gives every run that seed.
+    baseline : {"value", "mean", "none"} or a sequence of them
+    alpha : float or sequence of floats, optional
+
+    Returns
+    -------
+    AscentRuns
+        ``runs[r]`` is run r as an :class:`AscentResult`.
+
+    Raises
+    ------
+    ValueError
+        On sequences of different lengths, an unknown estimator or baseline, or any argument that
+        :func:`gradient_ascent` refuses.
+    """
+    steps = _check_count(steps, "steps", minimum=0)
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {ESTIMATORS} (a callable needs gradient_ascent), "
+                         f"got {estimator!r}")
+    options = {"step_size": step_size, "n": n, "rng": rng, "baseline": baseline, "alpha": alpha}
+    sequences = {k: v for k, v in ((k, _per_run(v, k)) for k, v in options.items()) if v is not None}
+    lengths = {len(v) for v in sequences.values()}
+    if theta0 is not None and np.ndim(theta0) == 4:
+        sequences["theta0"] = list(np.asarray(theta0, dtype=np.float64))
+        lengths.add(len(sequences["theta0"]))
+    if len(lengths) > 1:
+        raise ValueError("the per-run sequences must have the same length, got "
+                         + ", ".join(f"{k}: {len(v)}" for k, v in sequences.items()))
+    R = lengths.pop() if lengths else 1
+    per_run = {k: sequences.get(k, [v] * R) for k, v in options.items()}
+    sizes = []
+    for eta in per_run["step_size"]:
+        if isinstance(eta, bool) or not isinstance(eta, (numbers.Real, np.floating, np.integer)) \
+                or not 0.0 < float(eta) < np.inf:
+            raise ValueError(f"step_size must be a positive finite number, got {eta!r}")
+        sizes.append(float(eta))
+    sizes = np.array(sizes)
+    H, S, A = mdp.horizon, mdp.n_states, mdp.n_actions
+    if theta0 is None:
+        theta = np.zeros((R, H, S, A))
+    else:
+        starts = sequences.pop("theta0", [theta0] * R)
+        theta = np.array([_check_theta(mdp, th) for th in starts])
+    alphas = None
+    if any(a is not None for a in per_run["alpha"]):
+        if any(a is None for a in per_run["alpha"]):
+            raise ValueError("alpha must be given for every run or for none")
+        alphas = np.array([_check_alpha(a) for a in per_run["alpha"]])
+    if estimator in ("cvar", "cvar_exact") and alphas is None:
+        raise ValueError(f"the {estimator!r} estimator needs alpha")
+    if estimator in ("reinforce", "cvar"):
+        counts = np.array([_check_count(k) for k in per_run["n"]])
+        shared = [g for g in per_run["rng"] if isinstance(g, np.random.Generator)]
+        if len({id(g) for g in shared}) < len(shared):
+            raise ValueError("each run draws from its own generator: give one seed or Generator per run")
+        gens = [as_generator(g) for g in per_run["rng"]]
+        ends = np.cumsum(counts)
+        runs = [slice(end - k, end) for end, k in zip(ends, counts)]   # the trajectories of each run
+        baselines = per_run["baseline"]
+        for b, k in zip(baselines, counts) if estimator == "reinforce" else ():
+            if not (isinstance(b, str) and b in BASELINES):
+                raise ValueError(f"baseline must be one of {BASELINES} here, got {b!r}")
+            if b == "mean" and k < 2:
+                raise ValueError("the 'mean' baseline needs n >= 2 trajectories")
+    if estimator == "cvar_exact":
+        lattice, support = _partial_sums(mdp, R)
+    mask = np.broadcast_to(mdp.allowed, theta.shape).reshape(R * H, S, A)
+    values = np.empty((R, steps + 1))
+    cvars = None if alphas is None else np.empty((R, steps + 1))
+
+    def policies():
+        return softmax_policy(theta.reshape(R * H, S, A), mask).reshape(R, H, S, A)
+
+    def record(k, pi, V):
+        """Values (and CVaRs) of iterate k; for cvar_exact, also its forward pass and return laws."""
+        values[:, k] = V[:, 0] @ mdp.mu
+        forward = laws = None
+        if estimator == "cvar_exact":       # the exact laws of the return, from the forward pass
+            forward = _forward_runs(mdp, pi, lattice)
+            laws = [Distribution(support, p) for p in forward[1]]
+        elif cvars is not None:
+            laws = [return_distribution(mdp, pi[r]) for r in range(R)]
+        if cvars is not None:
+            cvars[:, k] = [law.cvar(a) for law, a in zip(laws, alphas)]
+        return forward, laws
+
+    pi = policies()
+    V = _evaluate_runs(mdp, pi)
+    forward, laws = record(0, pi, V)
+    for k in range(steps):
+        if estimator == "exact":
+            g = _exact_gradient_runs(mdp, pi, V)
+        elif estimator == "cvar_exact":
+            q = np.array([float(law.value_at_risk(a)) for law, a in zip(laws, alphas)])
+            final = np.minimum(support[None, :] - q[:, None], 0.0)
+            g = _utility_gradient_runs(pi, lattice, forward[0], final) / alphas[:, None, None, None]
+        else:
+            owner, states, actions, rewards = _simulate_runs(mdp, pi, counts, gens)
+            if estimator == "reinforce":
+                to_go = np.cumsum(rewards[::-1], axis=0)[::-1]          # reward to go, (H, N)
+                with_value = np.array([b == "value" for b in baselines])[owner]
+                w = to_go - np.where(with_value, V[owner, np.arange(H)[:, None], states[:H]], 0.0)
+                for r in (r for r, b in enumerate(baselines) if b == "mean"):
+                    mine = np.ascontiguousarray(to_go[:, runs[r]].T)     # (n, H), summed as reinforce_gradient does
+                    w[:, runs[r]] = (to_go[:, runs[r]] - ((mine.sum(axis=0, keepdims=True) - mine)
+                                                          / (counts[r] - 1)).T)
+            else:
+                returns = rewards.sum(axis=0)
+                tail = np.empty_like(returns)
+                for r, part in enumerate(runs):
+                    q = float(Distribution.from_samples(returns[part]).value_at_risk(alphas[r]))
+                    tail[part] = np.minimum(returns[part] - q, 0.0) / alphas[r]
+                w = np.broadcast_to(tail, (H, tail.size))
+            g = _score_means(pi, owner, counts, states, actions, w)
+        theta += sizes[:, None, None, None] * g
+        pi = policies()
+        V = _evaluate_runs(mdp, pi)
+        forward, laws = record(k + 1, pi, V)
+    return AscentRuns(theta, pi, values, cvars)

@@ -21,11 +21,13 @@ How the figure is shown depends on the matplotlib backend:
   is placed in the box and redrawn with ``canvas.draw_idle()``;
 - with any other backend (the default inline backend, or Agg without a notebook)
   the figure is rendered to PNG in an ``ipywidgets.Image`` after each change,
-  which costs a single draw and works headless.  The figure is then closed in
-  pyplot so that the inline backend does not show a second, static copy at the
-  end of the cell; the figure object itself stays usable.  Build the figure and
-  the interactive object in the same cell, or the inline backend will already
-  have shown the figure once at the end of the first cell.
+  which costs a single draw and works headless (the pixels of ``savefig``, drawn by
+  an Agg canvas that the panel keeps and written by :func:`png_from_rgba`: about a
+  quarter faster than ``savefig``).  The figure is then closed in pyplot so that the
+  inline backend does not show a second, static copy at the end of the cell; the
+  figure object itself stays usable.  Build the figure and the interactive object in
+  the same cell, or the inline backend will already have shown the figure once at the
+  end of the first cell.
 
 The PNG is drawn at :data:`PIXEL_RATIO` times the figure's dpi and shown at the
 figure's own size in CSS pixels (``figsize * dpi``), never wider: sharp on
@@ -43,15 +45,19 @@ import base64
 import html
 import inspect
 import io
+import struct
 import time
+import zlib
 from collections import deque
 from collections.abc import Callable, Mapping
 
 import ipywidgets
 import numpy as np
 from IPython import get_ipython
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-__all__ = ["slider", "interactive_figure", "Interactive", "Panel", "PIXEL_RATIO", "DESCRIPTION_WIDTH"]
+__all__ = ["slider", "interactive_figure", "Interactive", "Panel", "png_from_rgba", "PIXEL_RATIO", "DESCRIPTION_WIDTH"]
 
 #: The figure's PNG has this many device pixels per CSS pixel (2: sharp on high-density screens).
 PIXEL_RATIO = 2
@@ -124,6 +130,42 @@ def slider(name, value, min, max, step, *, kind="float", description=None, conti
         value=float(value), min=float(min), max=float(max), step=float(step),
         readout_format=f".{_decimals(step)}f", **common,
     )
+
+
+def png_from_rgba(rgba: np.ndarray, level: int = 1) -> bytes:
+    """A PNG image of an (h, w, 4) uint8 array of RGBA pixels, written directly with zlib.
+
+    The image is stored as RGB when every pixel is opaque (as for a figure with an opaque
+    background) and as RGBA otherwise; either way it decodes to exactly these pixels.  Rows are
+    stored unfiltered and compressed at ``level`` (1: fast): for figures, mostly flat colours,
+    the file is about as small as with Pillow's adaptive filters and is written about three
+    times faster.
+
+    Parameters
+    ----------
+    rgba : ndarray of uint8, shape (h, w, 4)
+    level : int, default 1
+        zlib compression level, 0 to 9.
+
+    Returns
+    -------
+    bytes
+    """
+    rgba = np.asarray(rgba)
+    if rgba.dtype != np.uint8 or rgba.ndim != 3 or rgba.shape[2] != 4 or 0 in rgba.shape[:2]:
+        raise ValueError(f"rgba must be a non-empty (h, w, 4) array of uint8, got {rgba.dtype} {rgba.shape}")
+    height, width = rgba.shape[:2]
+    opaque = bool((rgba[:, :, 3] == 255).all())
+    pixels = rgba[:, :, :3] if opaque else rgba
+    rows = np.zeros((height, 1 + width * pixels.shape[2]), dtype=np.uint8)   # filter byte 0: none
+    rows[:, 1:] = pixels.reshape(height, -1)
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    header = struct.pack(">IIBBBBB", width, height, 8, 2 if opaque else 6, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header)
+            + chunk(b"IDAT", zlib.compress(rows.data, level)) + chunk(b"IEND", b""))
 
 
 class Panel(ipywidgets.VBox):
@@ -199,6 +241,7 @@ class Interactive:
             if not (hasattr(widget, "value") and hasattr(widget, "observe")):
                 raise ValueError(f"slider {name!r} must be an ipywidgets value widget, got {type(widget).__name__}")
         self.figure = figure
+        self._agg = None  # the Agg canvas that draws the PNG, made at the first redraw
         self.compute = compute
         self.sliders = dict(sliders)
         self._signature = inspect.signature(figure.update)
@@ -327,11 +370,35 @@ class Interactive:
         if self._live:
             self.figure.fig.canvas.draw_idle()
             return
-        buffer = io.BytesIO()
-        # fast zlib level: the draw dominates, and the PNG only travels to the browser
-        self.figure.fig.savefig(buffer, format="png", dpi=PIXEL_RATIO * self.figure.fig.dpi,
-                                pil_kwargs={"compress_level": 1})
-        self.view.value = buffer.getvalue()
+        self.view.value = self._render_png()
+
+    def _render_png(self) -> bytes:
+        """The figure drawn at :data:`PIXEL_RATIO` times its dpi, as PNG bytes.
+
+        The pixels are those of ``fig.savefig(format="png", dpi=PIXEL_RATIO * fig.dpi)`` with the
+        default savefig settings, obtained faster: the figure is drawn by one Agg canvas kept
+        for the panel (its renderer, and so matplotlib's cache of text sizes, survives from one
+        move to the next, where ``savefig`` starts a new one each time), and the pixels are
+        written by :func:`png_from_rgba` instead of Pillow's adaptive PNG filters, which take
+        about three times longer for the same size.  The figure keeps its own canvas and dpi.
+        """
+        fig = self.figure.fig
+        if not isinstance(fig, Figure):                     # any other figure object: its savefig
+            buffer = io.BytesIO()
+            fig.savefig(buffer, format="png", dpi=PIXEL_RATIO * fig.dpi)
+            return buffer.getvalue()
+        own_canvas, dpi = fig.canvas, fig.dpi
+        if self._agg is None or self._agg.figure is not fig:
+            self._agg = FigureCanvasAgg(fig)                # which makes itself fig.canvas ...
+            fig.set_canvas(own_canvas)                      # ... until the figure gets its own back
+        try:
+            fig.set_canvas(self._agg)
+            fig.dpi = PIXEL_RATIO * dpi
+            self._agg.draw()
+            return png_from_rgba(np.asarray(self._agg.buffer_rgba()))
+        finally:
+            fig.dpi = dpi
+            fig.set_canvas(own_canvas)
 
     def _repr_mimebundle_(self, **kwargs):
         return self.widget._repr_mimebundle_(**kwargs)

@@ -9,9 +9,9 @@ from bruteforce import random_mdp, trajectories
 from course.dp import backward_induction, evaluate
 from course.laws import return_distribution
 from course.mdp import FiniteMDP
-from course.policy_gradient import (AscentResult, GradientEstimate, cvar_gradient, exact_cvar_gradient,
-                                    exact_gradient, expected_utility_gradient, gradient_ascent, policy_cvar,
-                                    reinforce_gradient, softmax_policy)
+from course.policy_gradient import (AscentResult, AscentRuns, GradientEstimate, cvar_gradient,
+                                    exact_cvar_gradient, exact_gradient, expected_utility_gradient, gradient_ascent,
+                                    gradient_ascent_runs, policy_cvar, reinforce_gradient, softmax_policy)
 
 
 def mean_return(mdp, theta):
@@ -259,3 +259,111 @@ def test_bad_inputs_raise(small_mdp):
         gradient_ascent(small_mdp, 3, 0.0)
     with pytest.raises(ValueError, match="must return finite values"):
         gradient_ascent(small_mdp, 1, 0.1, estimator=lambda th, rng: np.zeros(3))
+
+
+# ------------------------------------------------------------------------------ many runs at once
+
+#: Batched and single runs add the same terms, some in another order (products for all the runs
+#: at once): their results agree to the rounding of those sums.
+SAME = {"rtol": 1e-12, "atol": 1e-12}
+
+
+def assert_same_runs(runs: AscentRuns, singles: list[AscentResult]):
+    """Run r of the batch is the single run r (same draws, so the same trajectories and results)."""
+    assert isinstance(runs, AscentRuns) and len(runs) == len(singles)
+    for r, one in enumerate(singles):
+        np.testing.assert_allclose(runs.values[r], one.values, **SAME)
+        np.testing.assert_allclose(runs.theta[r], one.theta, **SAME)
+        np.testing.assert_allclose(runs.policy[r], one.policy, **SAME)
+        assert (runs.cvars is None) == (one.cvars is None)
+        if one.cvars is not None:
+            np.testing.assert_allclose(runs.cvars[r], one.cvars, **SAME)
+        assert isinstance(runs[r], AscentResult) and np.array_equal(runs[r].theta, runs.theta[r])
+
+
+def test_runs_are_the_single_exact_runs(small_mdp):
+    theta0 = theta_for(small_mdp, 4)
+    sizes = [0.5, 1.0, 2.5]
+    runs = gradient_ascent_runs(small_mdp, 25, sizes, theta0=theta0, alpha=0.3)
+    assert_same_runs(runs, [gradient_ascent(small_mdp, 25, eta, theta0=theta0, alpha=0.3) for eta in sizes])
+    starts = np.stack([theta_for(small_mdp, k) for k in range(3)])          # one start per run
+    runs = gradient_ascent_runs(small_mdp, 10, 1.0, theta0=starts)
+    assert_same_runs(runs, [gradient_ascent(small_mdp, 10, 1.0, theta0=th) for th in starts])
+
+
+def test_runs_are_the_single_reinforce_runs(small_mdp):
+    """Each run draws from its own generator as gradient_ascent does: the same trajectories."""
+    ns, seeds, baselines = [3, 8, 8, 20, 2], [1, 2, 3, 4, np.random.default_rng(5)], ["none", "value", "mean", "value", "mean"]
+    runs = gradient_ascent_runs(small_mdp, 15, 0.7, estimator="reinforce", n=ns, rng=seeds, baseline=baselines)
+    seeds[-1] = np.random.default_rng(5)
+    singles = [gradient_ascent(small_mdp, 15, 0.7, estimator="reinforce", n=n, rng=seed, baseline=b)
+               for n, seed, b in zip(ns, seeds, baselines)]
+    assert_same_runs(runs, singles)
+    assert not np.allclose(runs.values[1], runs.values[3])          # different seeds, different runs
+
+
+def test_runs_are_the_single_cvar_runs(cvar_case):
+    mdp, _, alpha = cvar_case
+    levels = [alpha, 0.5, 0.9, 1.0]
+    runs = gradient_ascent_runs(mdp, 30, 2.0, estimator="cvar_exact", alpha=levels)
+    assert_same_runs(runs, [gradient_ascent(mdp, 30, 2.0, estimator="cvar_exact", alpha=a) for a in levels])
+    runs = gradient_ascent_runs(mdp, 10, 2.0, estimator="cvar", n=[300, 50], rng=[6, 7], alpha=[alpha, 0.6])
+    assert_same_runs(runs, [gradient_ascent(mdp, 10, 2.0, estimator="cvar", n=n, rng=seed, alpha=a)
+                            for n, seed, a in ((300, 6, alpha), (50, 7, 0.6))])
+
+
+def test_runs_on_a_sparse_mdp(small_mdp):
+    sparse = small_mdp.to_sparse()
+    for options in ({}, {"estimator": "reinforce", "n": 6, "rng": 3}, {"estimator": "cvar_exact", "alpha": 0.4}):
+        runs = gradient_ascent_runs(sparse, 8, [0.5, 1.5], **options)
+        assert_same_runs(runs, [gradient_ascent(sparse, 8, eta, **options) for eta in (0.5, 1.5)])
+        assert_same_runs(runs, [gradient_ascent(small_mdp, 8, eta, **options) for eta in (0.5, 1.5)])
+
+
+def generous_gamble():
+    """The game of the policy-gradient session (H09): safe or risky three times, the gamble won pays 3."""
+    from course.examples.safe_or_risky import STATES, safe_or_risky
+
+    book = safe_or_risky(3)
+    rewards = np.array(book.r[0])
+    rewards[:, :, STATES.index("got 2")] = 3.0
+    return book.replace(r=rewards)
+
+
+def test_the_session_panels_show_the_single_runs():
+    """The policy-gradient session's panels batch their runs: the curves are those of the single runs."""
+    game = generous_gamble()
+    sizes = list(np.round(np.arange(0.25, 3.001, 0.25), 4))
+    assert_same_runs(gradient_ascent_runs(game, 50, sizes), [gradient_ascent(game, 50, eta) for eta in sizes])
+    seeds, baselines = [*range(6)] * 2, ["none"] * 6 + ["value"] * 6
+    for eta, n in ((1.5, 10), (3.0, 100)):              # the start, and the far corner of the grid
+        runs = gradient_ascent_runs(game, 50, eta, estimator="reinforce", n=n, rng=seeds, baseline=baselines)
+        assert_same_runs(runs, [gradient_ascent(game, 50, eta, estimator="reinforce", n=n, rng=seed, baseline=b)
+                                for seed, b in zip(seeds, baselines)])
+    levels = [0.1, 0.25, 0.95]
+    runs = gradient_ascent_runs(game, 100, 2.0, estimator="cvar_exact", alpha=levels)
+    assert_same_runs(runs, [gradient_ascent(game, 100, 2.0, estimator="cvar_exact", alpha=a) for a in levels])
+
+
+def test_runs_reject_bad_arguments(small_mdp):
+    with pytest.raises(ValueError, match="same length"):
+        gradient_ascent_runs(small_mdp, 3, [1.0, 2.0], estimator="reinforce", rng=[1, 2, 3])
+    shared = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="its own generator"):
+        gradient_ascent_runs(small_mdp, 3, [1.0, 2.0], estimator="reinforce", rng=shared)
+    with pytest.raises(ValueError, match="a callable needs gradient_ascent"):
+        gradient_ascent_runs(small_mdp, 3, 1.0, estimator=lambda th, g: th)
+    with pytest.raises(ValueError, match="needs alpha"):
+        gradient_ascent_runs(small_mdp, 3, 1.0, estimator="cvar_exact")
+    with pytest.raises(ValueError, match="every run or for none"):
+        gradient_ascent_runs(small_mdp, 3, 1.0, alpha=[0.5, None])
+    with pytest.raises(ValueError, match="baseline must be one of"):
+        gradient_ascent_runs(small_mdp, 3, 1.0, estimator="reinforce", rng=0, baseline="median")
+    with pytest.raises(ValueError, match="needs n >= 2"):
+        gradient_ascent_runs(small_mdp, 3, 1.0, estimator="reinforce", rng=0, n=1, baseline="mean")
+    with pytest.raises(ValueError, match="step_size must be a positive"):
+        gradient_ascent_runs(small_mdp, 3, [1.0, 0.0])
+    with pytest.raises(ValueError, match="empty sequence"):
+        gradient_ascent_runs(small_mdp, 3, [])
+    with pytest.raises(ValueError, match="theta must have shape"):
+        gradient_ascent_runs(small_mdp, 3, 1.0, theta0=np.zeros((1, 1, 1)))

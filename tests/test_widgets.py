@@ -320,3 +320,62 @@ def test_displayed_panel_carries_a_static_png_of_its_figure():
     assert base64.b64decode(data["image/png"]) == bytes(ui.view.value)   # the last figure drawn
     assert metadata["image/png"] == {"width": ui.css_size[0], "height": ui.css_size[1]}
     assert ui._repr_mimebundle_() == (data, metadata)
+
+
+def pixels(png: bytes) -> np.ndarray:
+    """The RGBA pixels of a PNG (decoded by Pillow, an independent reader)."""
+    import io
+
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGBA"))
+
+
+def savefig_pixels(fig) -> np.ndarray:
+    import io
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=widgets.PIXEL_RATIO * fig.dpi)
+    return pixels(buffer.getvalue())
+
+
+def test_redrawn_image_has_the_pixels_savefig_draws():
+    """The panel's own Agg canvas and PNG writer give exactly savefig's pixels, move after move."""
+    x = np.arange(50.0)
+    fig = plots.curves(x, np.stack([np.sin(x / 7), np.cos(x / 5)]), np.stack([np.sin(x / 7) - 0.2] * 2),
+                       np.stack([np.sin(x / 7) + 0.2] * 2), labels=["a", "b"], xlabel="step", ylabel="value")
+    ui = widgets.interactive_figure(
+        fig, lambda k: {"means": np.stack([np.sin(x / k), np.cos(x / k)]), "_text": f"k = {k}"},
+        {"k": widgets.slider("k", 7, 2, 12, 1, kind="int")})
+    canvas, dpi = fig.fig.canvas, fig.fig.dpi
+    for k in (3, 9, 12):
+        ui.sliders["k"].value = k
+        assert np.array_equal(pixels(ui.png), savefig_pixels(fig.fig))
+    assert fig.fig.canvas is canvas and fig.fig.dpi == dpi      # the figure keeps its canvas and dpi
+    law_ui, law_fig, _ = make_ui()
+    law_ui.update(p=0.35, alpha=0.2)
+    assert np.array_equal(pixels(law_ui.png), savefig_pixels(law_fig.fig))
+
+
+def test_transparent_figure_keeps_its_alpha_channel():
+    ui, fig, _ = make_ui()
+    fig.fig.patch.set_alpha(0.0)
+    fig.ax.patch.set_alpha(0.5)
+    ui.update(p=0.7)
+    assert ui.png[25] == 6                                         # colour type RGBA, not RGB
+    assert np.array_equal(pixels(ui.png), savefig_pixels(fig.fig))
+    assert pixels(ui.png)[0, 0, 3] == 0
+
+
+def test_png_from_rgba_round_trips_and_checks_its_input():
+    rng = np.random.default_rng(1)
+    opaque = rng.integers(0, 256, size=(7, 5, 4), dtype=np.uint8)
+    opaque[:, :, 3] = 255
+    assert widgets.png_from_rgba(opaque)[25] == 2                 # colour type RGB
+    np.testing.assert_array_equal(pixels(widgets.png_from_rgba(opaque)), opaque)
+    seen_through = rng.integers(0, 256, size=(3, 4, 4), dtype=np.uint8)
+    np.testing.assert_array_equal(pixels(widgets.png_from_rgba(seen_through, level=9)), seen_through)
+    assert png_size(widgets.png_from_rgba(opaque)) == (5, 7)
+    for bad in (opaque.astype(np.float64), opaque[:, :, :3], np.zeros((0, 3, 4), dtype=np.uint8)):
+        with pytest.raises(ValueError, match="rgba must be"):
+            widgets.png_from_rgba(bad)

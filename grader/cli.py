@@ -132,15 +132,8 @@ def _lms_details(folder) -> dict:
     """Names and submission times the LMS download told, for the gradebook."""
     from grader import lms
 
-    manifest = lms.read_manifest(folder) or {"students": []}
-    names, times = {}, {}
-    for student in manifest["students"]:
-        if isinstance(student, dict) and isinstance(student.get("id"), str):
-            if student.get("name"):
-                names[student["id"]] = str(student["name"])
-            if student.get("submitted"):
-                times[student["id"]] = str(student["submitted"])
-    return {"names": names, "submitted_at": times}
+    return {"names": lms.manifest_field(folder, "name"),
+            "submitted_at": lms.manifest_field(folder, "submitted")}
 
 
 def _collected(args, session):
@@ -221,8 +214,7 @@ def main_grade(argv: list[str]) -> int:
         refused = sum(1 for row in late_rows if row["late"].get("refused"))
         print(f"late: {len(late_rows)} submission(s), {refused} refused (see the penalty column)",
               file=sys.stderr)
-    if policy is not None and any("the time is the file's" in row.get("late", {}).get("message", "")
-                                  for row in results):
+    if any(row.get("late", {}).get("source") == "file" for row in results):
         print("warning: some submission times are file times (no LMS manifest): a copy or an "
               "unzip may have changed them", file=sys.stderr)
     if args.gradebook is not None:

@@ -168,6 +168,8 @@ class Lateness:
         Handed in after the hard deadline.
     message : str
         The sentence for the feedback ("" when on time).
+    source : str
+        Where the time comes from: ``"lms"``, or ``"file"`` (a file's time, not to be trusted).
     """
 
     submitted: str
@@ -175,14 +177,19 @@ class Lateness:
     penalty: float
     refused: bool
     message: str
+    source: str = "lms"
 
 
 def assess(policy: LatePolicy, submitted, max_points: float, source: str = "lms") -> Lateness:
     """The lateness of work handed in at ``submitted`` (ISO text, datetime or None).
 
     ``source`` is where the time comes from: ``"lms"``, or ``"file"`` (a file's time, which
-    the message warns may be wrong).
+    the message warns may be wrong); it is kept in the result.
     """
+    return dataclasses.replace(_assess(policy, submitted, max_points, source), source=source)
+
+
+def _assess(policy: LatePolicy, submitted, max_points: float, source: str) -> Lateness:
     try:
         when = None if submitted in (None, "") else parse_time(submitted, policy.due.tzinfo)
     except ValueError:
@@ -213,13 +220,9 @@ def submission_times(folder) -> dict[str, tuple[str, str]]:
     """``{student: (time, source)}`` from the LMS manifest of ``folder``; {} without one."""
     from grader import lms
 
-    manifest = lms.read_manifest(folder) or {"students": []}
-    times = {}
-    for student in manifest["students"]:
-        if isinstance(student, dict) and isinstance(student.get("id"), str) \
-                and isinstance(student.get("submitted"), str) and student["submitted"]:
-            times[student["id"]] = (student["submitted"], str(student.get("time_source") or "lms"))
-    return times
+    sources = lms.manifest_field(folder, "time_source")
+    return {student: (when, sources.get(student, "lms"))
+            for student, when in lms.manifest_field(folder, "submitted").items()}
 
 
 def file_time(path) -> str:
@@ -239,6 +242,7 @@ def apply(row: dict, lateness: Lateness) -> dict:
     points = round(sum(q["points"] for q in row["questions"].values()), 6)
     row["penalty"] = lateness.penalty
     row["late"] = {"submitted": lateness.submitted, "days": lateness.days,
-                   "refused": lateness.refused, "message": lateness.message}
+                   "refused": lateness.refused, "message": lateness.message,
+                   "source": lateness.source}
     row["total"] = round(max(0.0, points - lateness.penalty), 6)
     return row

@@ -737,6 +737,15 @@ def read_manifest(folder) -> dict | None:
     return data if isinstance(data, dict) and isinstance(data.get("students"), list) else None
 
 
+def manifest_field(folder, key: str) -> dict[str, str]:
+    """``{student id: value}`` of one text field (``"name"``, ``"submitted"``...) of the
+    students of the manifest of ``folder``, where it is a non-empty string; {} without one."""
+    manifest = read_manifest(folder) or {"students": []}
+    return {s["id"]: s[key] for s in manifest["students"]
+            if isinstance(s, dict) and isinstance(s.get("id"), str)
+            and isinstance(s.get(key), str) and s[key]}
+
+
 def _write_if_changed(path: Path, data: bytes) -> bool:
     """Write ``data`` to ``path`` atomically unless it already holds it; whether it wrote."""
     try:

@@ -156,6 +156,7 @@ def canonical_row(session, row) -> dict:
         items[question.id] = {"points": _number(item.get("points")),
                               "max": _number(item.get("max", question.points)),
                               "message": _text(item.get("message", ""))}
+    flags = row.get("flags") if isinstance(row.get("flags"), list) else []
     lateness = row.get("late")
     late_message = None
     if lateness is not None:
@@ -164,8 +165,7 @@ def canonical_row(session, row) -> dict:
                          message=_text(row.get("message")), total=_number(row.get("total")),
                          max=_number(row.get("max", session.max_points)), questions=items,
                          penalty=max(0.0, _number(row.get("penalty", 0.0))), late=late_message,
-                         flags=_text("; ".join(_text(f, 300) for f in row.get("flags", [])
-                                               if isinstance(row.get("flags"), list))),
+                         flags=_text("; ".join(_text(f, 300) for f in flags)),
                          variant=_variant_text(row.get("variant")))
 
 

@@ -431,11 +431,7 @@ def names_of(out_dir, roster=None) -> dict[str, str]:
     from grader import lms
     from grader.gradebook import read_roster
 
-    names = {}
-    manifest = lms.read_manifest(Path(out_dir) / "submissions") or {"students": []}
-    for student in manifest["students"]:
-        if isinstance(student, dict) and isinstance(student.get("id"), str) and student.get("name"):
-            names[student["id"]] = str(student["name"])
+    names = lms.manifest_field(Path(out_dir) / "submissions", "name")
     if roster is not None:
         names.update({row["id"]: row["name"] for row in read_roster(roster) if row["name"]})
     return names

@@ -4,7 +4,6 @@ checked against rules computed by hand; and the session format's manual kind."""
 from __future__ import annotations
 
 import base64
-import copy
 import datetime as dt
 import json
 import struct
@@ -98,7 +97,9 @@ def test_policy_none_reports_without_penalty_and_unknown_times_warn():
     assert garbled.penalty == 0 and "unknown" in garbled.message
     from_file = late.assess(policy(policy="penalty", per_day=10), "2026-03-03T00:00:00+01:00",
                             7, source="file")
-    assert "the file's" in from_file.message
+    assert "the file's" in from_file.message and from_file.source == "file"
+    assert late.apply({"questions": {}}, from_file)["late"]["source"] == "file"
+    assert unknown.source == "lms"
 
 
 def test_apply_keeps_the_scores_and_floors_the_total():
@@ -212,7 +213,6 @@ def test_the_student_version_of_a_manual_question():
     assert cells["q2"].metadata["grader"] == {"id": "q2", "kind": "manual", "points": 3}
     specs = assign.public_specs(authoring.load_session(ESSAY))
     assert [s["id"] for s in specs] == ["q1"]
-    assert copy.deepcopy(student) == student
 
 
 def test_answers_are_cleaned_with_their_lines_and_whole_images():

@@ -24,6 +24,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import hashlib
+import json
 import keyword
 import math
 import re
@@ -40,9 +41,9 @@ KINDS = ("value", "function", "manual")
 #: The kinds graded by the grader itself (a manual question is scored by hand).
 AUTOMATIC_KINDS = ("value", "function")
 PUBLIC_TYPES = ("float", "int", "array", "distribution", "policy", "str", "bool")
-PUBLIC_KEYS = ("type", "shape", "range", "cases")
-QUESTION_KEYS = ("id", "kind", "name", "points", "tolerance", "public")
-MANUAL_KEYS = ("id", "kind", "points", "rubric")
+PUBLIC_KEYS = ("type", "shape", "range", "cases", "choices")
+QUESTION_KEYS = ("id", "kind", "name", "points", "tolerance", "public", "book")
+MANUAL_KEYS = ("id", "kind", "points", "rubric", "book")
 #: What the student finds in a manual question's markdown cell (the source holds the model answer).
 MANUAL_PROMPT = "*Your answer here (graded by hand, {points} points).*"
 DEFAULT_TOLERANCE = {"rtol": 1e-6, "atol": 1e-9}
@@ -78,6 +79,9 @@ class Question:
     rubric : str or None
         How a manual question is scored (shown on the review sheet and the feedback page);
         ``None`` for the other kinds.
+    book : str
+        The item of the book the question exercises, e.g. ``"Exercise 1.2"`` (``""`` when
+        not given); listed in the question table (:mod:`grader.question_table`).
     """
 
     id: str
@@ -88,6 +92,7 @@ class Question:
     public: dict
     hidden_calls: str | None
     rubric: str | None = None
+    book: str = ""
 
     @property
     def automatic(self) -> bool:
@@ -332,6 +337,15 @@ def _check_public(public, kind: str) -> dict:
             raise ValueError("public 'range' must be [low, high] with numbers or nulls")
         if None not in bounds and bounds[0] > bounds[1]:
             raise ValueError("public 'range' has low > high")
+    if "choices" in public:
+        choices = public["choices"]
+        if kind != "value":
+            raise ValueError("public 'choices' only make sense for a value question")
+        if not (isinstance(choices, list) and len(choices) >= 2
+                and all(isinstance(c, (str, int, bool)) for c in choices)
+                and len({json.dumps(c) for c in choices}) == len(choices)):
+            raise ValueError("public 'choices' must be a list of at least two distinct "
+                             "strings, ints or booleans")
     if "cases" in public:
         if kind != "function":
             raise ValueError("public 'cases' only make sense for a function question")
@@ -370,7 +384,7 @@ def _manual_question(meta: dict) -> Question:
     rubric = meta.get("rubric")
     if not isinstance(rubric, str) or not rubric.strip():
         raise ValueError(f"question {qid}: a manual question needs a 'rubric' (how it is scored)")
-    return Question(qid, "manual", "", points, {}, {}, None, rubric)
+    return Question(qid, "manual", "", points, {}, {}, None, rubric, _check_book(meta.get("book"), qid))
 
 
 def _question(meta: dict) -> Question:
@@ -400,7 +414,17 @@ def _question(meta: dict) -> Question:
         public = _check_public(meta.get("public"), kind)
     except ValueError as exc:
         raise ValueError(f"question {qid}: {exc}") from None
-    return Question(qid, kind, name, points, tolerance, public, None)
+    return Question(qid, kind, name, points, tolerance, public, None,
+                    book=_check_book(meta.get("book"), qid))
+
+
+def _check_book(book, qid) -> str:
+    if book is None:
+        return ""
+    if not isinstance(book, str) or not book.strip() or len(book) > 120:
+        raise ValueError(f"question {qid}: 'book' must name an item of the book, "
+                         f"such as \"Exercise 1.2\" (a short string), got {book!r}")
+    return book.strip()
 
 
 def _where(index: int, cell) -> str:

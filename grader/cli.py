@@ -248,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point: dispatch to ``assign`` or ``grade``; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     skip_unused_import_cost()
-    commands = ("assign", "grade", "gradebook", "review", "similarity", "variants")
+    commands = ("assign", "grade", "gradebook", "questions", "review", "similarity", "variants")
     if not argv or argv[0] not in commands:
         print("usage: python -m grader {assign,grade,gradebook,similarity} ...\n"
               "  assign SOURCE [--check]   write or check the student notebook\n"
@@ -259,6 +259,7 @@ def main(argv: list[str] | None = None) -> int:
               "        [--due TIME] [--late-policy none|penalty|refuse] [--penalty-per-day P]\n"
               "        [--penalty-cap P] [--deadline TIME] [--timezone ZONE] [--secret FILE]\n"
               "  gradebook DB {record|show|set|unset|weights|policy|roster|history|export} ...\n"
+              "  questions SOURCE... [--markdown FILE] [--check]   the table of the questions\n"
               "  review {sheet OUT SOURCE | import CSV... --gradebook DB --who NAME}\n"
               "  similarity SESSION SUBMISSIONS --out FILE [--top N]\n"
               "  variants {secret --out FILE | codes ROSTER --secret FILE --out CSV | show SOURCE}",
@@ -273,6 +274,10 @@ def main(argv: list[str] | None = None) -> int:
         from grader.gradebook import main_gradebook
 
         return main_gradebook(rest)
+    if command == "questions":
+        from grader.question_table import main_questions
+
+        return main_questions(rest)
     if command == "review":
         from grader.review import main_review
 

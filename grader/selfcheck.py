@@ -11,7 +11,8 @@ written there as one compressed line (:func:`encode_specs`), and its own namespa
 
 A spec is ``{"id", "kind", "name", "points", "tolerance", "public"}`` where ``public``
 may give the expected ``type``, ``shape`` (``None`` for any length), ``range``
-(``[low, high]``, ``None`` for no bound) and, for a function question, ``cases``: source
+(``[low, high]``, ``None`` for no bound), for a multiple-choice value question ``choices``
+(the allowed answers, public by nature) and, for a function question, ``cases``: source
 of small public calls ``[(args_tuple, expected), ...]``. The checker knows nothing else:
 no graded answer and no hidden input ever reaches the student's notebook, so it cannot
 reveal one. It never raises: a mistake in the student's code is reported, not thrown.
@@ -95,6 +96,13 @@ def _type_ok(x, wanted: str) -> bool:
     return True
 
 
+def _is_choice(x, choice) -> bool:
+    """Whether ``x`` is the allowed answer ``choice`` (a str, an int or a bool)."""
+    if isinstance(choice, (bool, str)):
+        return type(x) in (type(choice), np.bool_ if isinstance(choice, bool) else str) and x == choice
+    return _is_number(x) and not isinstance(x, (bool, np.bool_)) and float(x) == choice
+
+
 def _spec_problems(x, public: dict, what: str, tol: float) -> tuple[list[str], list[str]]:
     """Problems of ``x`` against the public type, shape and range; and what passed."""
     problems, passed = [], []
@@ -103,6 +111,12 @@ def _spec_problems(x, public: dict, what: str, tol: float) -> tuple[list[str], l
         if not _type_ok(x, wanted):
             return [f"{what} should be {_WANTED[wanted]}, but it is {_describe(x)}"], passed
         passed.append(_WANTED[wanted])
+    choices = public.get("choices")
+    if choices is not None:
+        if not any(_is_choice(x, c) for c in choices):
+            return [f"{what} should be one of {', '.join(map(repr, choices))}, "
+                    f"but it is {_describe(x)}"], passed
+        passed.append("one of the choices")
     if _is_number(x) and math.isnan(float(x)):
         problems.append(f"{what} is NaN")
     shape = public.get("shape")

@@ -117,6 +117,16 @@ BAD = [
     ("unknown public type", [("code", "x = 1", value_q(public={"type": "number"}))]),
     ("only make sense for a function", [("code", "x = 1", value_q(public={"cases": "[]"}))]),
     ("'range' must be", [("code", "x = 1", value_q(public={"range": [0]}))]),
+    ("'choices' must be a list", [("code", "x = 1", value_q(public={"choices": ["a"]}))]),
+    ("'choices' must be a list", [("code", "x = 1", value_q(public={"choices": ["a", "a"]}))]),
+    ("'choices' must be a list", [("code", "x = 1", value_q(public={"choices": [0.5, 1.5]}))]),
+    ("'choices' must be a list", [("code", "x = 1", value_q(public={"choices": "ab"}))]),
+    ("'choices' only make sense for a value", [FUNCTION_CELL, HIDDEN_CELL,
+                                               ("code", "y = 1", function_q(qid="q3", name="g",
+                                                                            public={"choices": [1, 2]}))]),
+    ("'book' must name an item", [("code", "x = 1", value_q(book=""))]),
+    ("'book' must name an item", [("code", "x = 1", value_q(book=12))]),
+    ("'book' must name an item", [("code", "x = 1", value_q(book="x" * 121))]),
     ("low > high", [("code", "x = 1", value_q(public={"range": [2, 1]}))]),
     ("'shape' must be", [("code", "x = 1", value_q(public={"shape": [-1]}))]),
     ("tolerance rtol must be", [("code", "x = 1", value_q(tolerance={"rtol": -1}))]),
@@ -141,6 +151,17 @@ def test_malformed_sources_raise_clear_errors(needle, cells):
     with pytest.raises(ValueError, match=None) as info:
         parse_session(notebook(*cells))
     assert needle in str(info.value)
+
+
+def test_book_items_and_choices_are_read():
+    cells = [("code", "x = 'b'", value_q(book=" Exercise 1.5 ", public={"type": "str",
+                                                                         "choices": ["a", "b"]})),
+             ("markdown", "the model answer", {"id": "q2", "kind": "manual", "points": 1,
+                                                "rubric": "1 point: the reason", "book": "Exercise 1.5"})]
+    first, second = parse_session(notebook(*cells)).questions
+    assert first.book == "Exercise 1.5" and first.public["choices"] == ["a", "b"]
+    assert second.book == "Exercise 1.5"
+    assert parse_session(notebook(VALUE_CELL)).questions[0].book == ""
 
 
 def test_errors_name_the_cell():

@@ -121,3 +121,27 @@ def test_self_check_in_a_real_kernel_passes_on_the_solution(tmp_path):
             text = "".join(o.get("text", "") for o in cell.outputs)
             result = [o["data"]["text/plain"] for o in cell.outputs if o.output_type == "execute_result"]
             assert result == ["True"] and "passes" in text, text
+
+
+@pytest.mark.parametrize("value, ok, words", [
+    ("b", True, "passes the public checks"),
+    ("e", False, "should be one of 'a', 'b', 'c'"),
+    ("B", False, "should be one of"),
+    (None, False, "still None"),
+    (2, False, "should be a string"),
+])
+def test_choice_question_checks(value, ok, words, capsys):
+    specs = [{"id": "q9", "kind": "value", "name": "pick", "points": 1,
+              "tolerance": {"rtol": 0.0, "atol": 0.0},
+              "public": {"type": "str", "choices": ["a", "b", "c"]}}]
+    result = make_checker(specs, {"pick": value})("q9")
+    out = capsys.readouterr().out
+    assert result is ok and words in out
+
+
+@pytest.mark.parametrize("value, ok", [(2, True), (np.int64(3), True), (2.0, True), (4, False),
+                                       (True, False), ("2", False)])
+def test_integer_choices_accept_any_integer_type(value, ok, capsys):
+    specs = [{"id": "q9", "kind": "value", "name": "pick", "points": 1,
+              "tolerance": {"rtol": 0.0, "atol": 0.0}, "public": {"choices": [1, 2, 3]}}]
+    assert make_checker(specs, {"pick": value})("q9") is ok

@@ -195,7 +195,7 @@ def answered_by_kit(code: str, kit: frozenset[str] | set[str] = frozenset()) -> 
         conditional or definition, a call other than the kit's, a method's or a conversion)
         lies inside the arguments of a call of the kit, or in an assignment whose names are
         only used there (``rush = np.full(...)`` then ``kit_function(model, rush)``). An empty
-        solution is not answered by the kit.
+        solution, or one of constants only (the letter of a choice), is not answered by the kit.
 
     Raises
     ------
@@ -211,6 +211,10 @@ def answered_by_kit(code: str, kit: frozenset[str] | set[str] = frozenset()) -> 
     if not body:
         return False
     module = ast.Module(body=body, type_ignores=[])
+    calls = {id(c.func) for c in _calls(module)}
+    if not any(isinstance(n, ast.Name) and isinstance(n.ctx, ast.Load) and id(n) not in calls
+               or _is_kit_call(n, kit) for n in ast.walk(module)):
+        return False                # constants only: a choice, written by the student
     inputs = _kit_arguments(module, kit)
     for statement in body:
         if not any(_computes(n, kit) and id(n) not in inputs for n in ast.walk(statement)):

@@ -63,6 +63,8 @@ def test_own_work_is_recognized(code):
 
 def test_an_empty_or_print_only_solution_is_not_a_kit_answer():
     assert not answered_by_kit("", KIT)
+    assert not answered_by_kit('pick = "b"  # the letter of a choice', KIT)
+    assert not answered_by_kit("pick = float(2)", KIT)
     assert not answered_by_kit("print(backward_induction(mdp))", KIT)
 
 

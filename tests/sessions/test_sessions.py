@@ -25,6 +25,8 @@ import numpy as np
 import pytest
 from nbclient import NotebookClient
 
+from grader.authoring import load_session
+
 ROOT = Path(__file__).resolve().parents[2]
 SOURCES = sorted((ROOT / "solutions").glob("*.ipynb"))
 IDS = [p.stem for p in SOURCES]
@@ -72,7 +74,10 @@ def test_solution_full_marks_student_zero(source, tmp_path):
                            "--out", str(out), "--jobs", "2"], cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stdout + done.stderr
     rows = {row["student"]: row for row in csv.DictReader(open(out / "grades.csv", encoding="utf-8"))}
-    assert float(rows["solution"]["total"]) == float(rows["solution"]["max"]) > 0, rows["solution"]
+    # questions graded by hand stay at 0 until the instructor's review: the rest is full marks
+    by_hand = sum(q.points for q in load_session(source).manual_questions)
+    assert float(rows["solution"]["max"]) > by_hand, rows["solution"]
+    assert float(rows["solution"]["total"]) == float(rows["solution"]["max"]) - by_hand, rows["solution"]
     assert float(rows["untouched"]["total"]) == 0.0, rows["untouched"]
 
 

@@ -14,6 +14,9 @@ The same model is given in two forms, which the tests check against each other:
   :func:`pushforward_kernel` turns the second form into the first by summing the demand law
   through ``step``.
 
+A terminal reward (Remark 1.11 (iii)): :func:`with_salvage` sells the bikes left after the last week
+back at a salvage price, folded into the reward of the last week.
+
 Order-up-to ((s, S)) policies: :func:`order_up_to` builds one, :func:`read_order_up_to` reads the
 structure off a policy, :func:`order_up_to_policies` lists the whole stationary family.
 
@@ -38,7 +41,8 @@ from ..mdp import FiniteMDP
 from ..policies import as_randomized
 
 __all__ = ["BikeStore", "StoreTrajectories", "OrderUpTo", "bike_store", "bike_store_dynamics",
-           "simulate_store", "pushforward_kernel", "order_up_to", "read_order_up_to", "order_up_to_policies"]
+           "simulate_store", "pushforward_kernel", "order_up_to", "read_order_up_to", "order_up_to_policies",
+           "with_salvage"]
 
 _INTEGER_TOL = 1e-9
 
@@ -476,3 +480,38 @@ def order_up_to_policies(mdp_or_M) -> dict:
         for reorder in range(level):
             family[(reorder, level)] = order_up_to(mdp_or_M, level, reorder)
     return family
+
+
+def with_salvage(mdp: FiniteMDP, salvage_price: float) -> FiniteMDP:
+    """The store whose leftover bikes are sold back at the end: a terminal reward (Remark 1.11 (iii)).
+
+    After the last week each bike still in the shop fetches ``salvage_price``: a terminal reward
+    r_{H+1}(s') = v s'.  As Remark 1.11 (iii) explains, it is folded into the last transition's
+    reward, r_H(s, a, s') + v s', so the result is again an MDP of Definition 1.10 (with V_{H+1} = 0).
+
+    Parameters
+    ----------
+    mdp : FiniteMDP
+        A store built by :func:`bike_store` (or any finite MDP whose state index is the stock).
+    salvage_price : float
+        v >= 0, paid per bike of the final stock S_{H+1}.
+
+    Returns
+    -------
+    FiniteMDP
+        The same kernels, initial law, admissible orders and names; rewards of shape (H, S, A, S),
+        equal to ``mdp.r`` except ``r[H-1, s, a, s2] = mdp.r[H-1, s, a, s2] + v * s2`` (0-based:
+        row H-1 is the book's week H).
+
+    Raises
+    ------
+    ValueError
+        For a negative or non-finite salvage price.
+    """
+    v = float(salvage_price)
+    if not np.isfinite(v) or v < 0:
+        raise ValueError(f"salvage_price must be a finite nonnegative number, got {salvage_price!r}")
+    H, S, A = mdp.horizon, mdp.n_states, mdp.n_actions
+    r = np.array(np.broadcast_to(mdp.r, (H, S, A, S)), dtype=np.float64)
+    r[H - 1] += v * np.arange(S, dtype=np.float64)[None, None, :]
+    return mdp.replace(r=r)

@@ -17,7 +17,7 @@ from course.distribution import Distribution
 from course.dp import backward_induction, evaluate
 from course.examples.bike_store import (BikeStore, bike_store, bike_store_dynamics, order_up_to,
                                         order_up_to_policies, pushforward_kernel, read_order_up_to,
-                                        simulate_store)
+                                        simulate_store, with_salvage)
 from course.laws import return_distribution
 
 # (M, storage_cost, fixed_cost, unit_cost, price, demand, H): the instances tested
@@ -43,10 +43,13 @@ def _pushforward(store: BikeStore):
     return P, R
 
 
-def _brute_force_values(store: BikeStore):
-    """V_t(s) = max_a sum_d P(D = d) [R(s, a, d) + V_{t+1}((s + a - d)_+)], written from Example 1.3."""
+def _brute_force_values(store: BikeStore, salvage_price: float = 0.0):
+    """V_t(s) = max_a sum_d P(D = d) [R(s, a, d) + V_{t+1}((s + a - d)_+)], written from Example 1.3.
+
+    The recursion starts from the terminal value V_{H+1}(s) = salvage_price * s (0 by default).
+    """
     M, H = store.M, store.H
-    V = [[0.0] * (M + 1) for _ in range(H + 1)]
+    V = [[0.0] * (M + 1) for _ in range(H)] + [[salvage_price * s for s in range(M + 1)]]
     for t in range(H - 1, -1, -1):
         for s in range(M + 1):
             best = -math.inf
@@ -258,3 +261,44 @@ def test_order_up_to_policies_is_the_whole_stationary_family():
     assert len(seen) == len(family)  # no policy listed twice
     with pytest.raises(ValueError, match="capacity"):
         order_up_to_policies(0)
+
+
+@pytest.mark.parametrize("name", list(INSTANCES))
+@pytest.mark.parametrize("salvage_price", [0.0, 0.8])
+def test_salvage_folded_into_the_last_reward_equals_a_terminal_value(name, salvage_price):
+    # Remark 1.11 (iii): folding v s' into r_H is the same as starting the recursion from V_{H+1} = v s
+    store = bike_store_dynamics(*INSTANCES[name])
+    mdp = store.mdp()
+    folded = with_salvage(mdp, salvage_price)
+    truth = _brute_force_values(store, salvage_price)
+    sol = backward_induction(folded)
+    np.testing.assert_allclose(sol.V[:-1], truth[:-1], rtol=1e-11, atol=1e-9)
+    np.testing.assert_array_equal(sol.V[-1], 0.0)
+    np.testing.assert_array_equal(folded.P, mdp.P)
+    np.testing.assert_array_equal(folded.mu, mdp.mu)
+    np.testing.assert_array_equal(folded.allowed, mdp.allowed)
+    np.testing.assert_array_equal(folded.r[:-1], mdp.r[:-1])
+    # a season's return now includes v S_{H+1}: exact law against the simulator's seasons
+    policy = sol.policy
+    law = return_distribution(folded, policy)
+    seasons = simulate_store(store, policy, 20_000, np.random.default_rng(11))
+    total = seasons.returns + salvage_price * seasons.states[:, -1]
+    assert abs(total.mean() - law.mean()) <= 5 * law.std() / math.sqrt(total.size) + 1e-12
+
+
+@pytest.mark.parametrize("salvage_price", [0.0, 0.25, 0.6, 0.9])
+def test_salvage_last_week_is_a_newsvendor(salvage_price):
+    # One week, no fixed cost, an empty shop: order y maximizing h E[y ^ D] - C y + v E[(y - D)_+],
+    # the newsvendor of Proposition 1.2 with gain g = h - C and loss l = C - v per unsold bike.
+    h, C = 3.0, 1.0
+    demand = Distribution.poisson(3.5)
+    mdp = with_salvage(bike_store(15, 0.2, 0.0, C, h, demand, H=1), salvage_price)
+    level = backward_induction(mdp).policy[0, 0]
+    assert level == demand.quantile((h - C) / (h - salvage_price))
+
+
+def test_with_salvage_rejects_a_bad_price():
+    mdp = bike_store(*INSTANCES["poisson3-fixed-cost"])
+    for bad in (-0.5, math.nan, math.inf):
+        with pytest.raises(ValueError, match="salvage_price"):
+            with_salvage(mdp, bad)

@@ -340,10 +340,16 @@ class UCB1(BanditAlgorithm):
 
 
 class KLUCB(BanditAlgorithm):
-    """The arm of largest :func:`kl_ucb_index`, asymptotically optimal on Bernoulli arms.
+    """The arm of largest :func:`kl_ucb_index`, with the exploration budget ``log t + c log log t``.
 
-    Its regret satisfies ``limsup E[R_T] / log T <=`` :func:`lai_robbins_constant` (Garivier and
-    Cappé, 2011), matching the lower bound.
+    Parameters
+    ----------
+    c : float, default 0
+        The weight of the ``log log t`` term.  The proof that the regret satisfies
+        ``limsup E[R_T] / log T <=`` :func:`lai_robbins_constant` on Bernoulli arms, matching the
+        lower bound (Garivier and Cappé, 2011), takes ``c = 3``; the default ``c = 0`` (budget
+        ``log t``) is the variant that their experiments recommend, and it is not covered by
+        that proof.
     """
 
     name = "KL-UCB"

@@ -124,3 +124,18 @@ def test_sparse_form_is_the_same_model(args, kw):
     np.testing.assert_allclose(b.V, a.V, rtol=0, atol=1e-12)
     assert return_distribution(sparse, a.policy).allclose(return_distribution(dense, a.policy))
     assert riverswim(500, 0.3, 0.6, 2).is_sparse and not riverswim(5, 0.3, 0.6, 2).is_sparse
+
+
+@pytest.mark.parametrize("N,p,q,H", [(1, 0.3, 0.6, 6), (3, 0.35, 0.6, 12), (5, 0.35, 0.6, 20), (4, 0.6, 0.1, 9)])
+def test_the_two_reward_conventions(N, p, q, H):
+    # What session H07 says about the kit's convention against the book's literal one.
+    kit, book = riverswim(N, p, q, H), riverswim(N, p, q, H, reward_when_staying=False)
+    np.testing.assert_array_equal(kit.P, book.P)
+    # every step that starts below N pays the same: they agree up to the first arrival in N
+    np.testing.assert_array_equal(np.asarray(kit.r[0])[:N], np.asarray(book.r[0])[:N])
+    # with the book's reward, in N with at least two decisions left, stepping back is strictly better
+    sol = backward_induction(book)
+    assert np.all(sol.Q[: H - 1, N, LEFT] > sol.Q[: H - 1, N, RIGHT])
+    # with the kit's, holding on is strictly better there
+    assert np.all(backward_induction(kit).policy[:, N] == RIGHT)
+    assert sol.value < backward_induction(kit).value

@@ -31,7 +31,8 @@ from ..mdp import FiniteMDP
 
 __all__ = ["MachineParameters", "MachineTrajectories", "machine_replacement", "discretize_machine",
            "wear_grid", "default_max_wear", "threshold_policy", "threshold_rule",
-           "replacement_thresholds", "simulate_machine", "KEEP", "REPLACE", "MAX_DENSE_BYTES"]
+           "replacement_thresholds", "simulate_machine", "threshold_average_cost",
+           "optimal_average_threshold", "effective_threshold", "KEEP", "REPLACE", "MAX_DENSE_BYTES"]
 
 #: Largest memory (bytes) that :func:`discretize_machine` accepts for its dense kernel.
 MAX_DENSE_BYTES = 512 * 2**20
@@ -371,3 +372,90 @@ def simulate_machine(params: MachineParameters, policy_fn, n: int, rng) -> Machi
         rewards[:, t] = -np.where(replace, replace_cost, params.cost(s))
         wear[:, t + 1] = np.where(replace, 0.0, s) + rng.exponential(params.wear_mean, size=n)
     return MachineTrajectories(wear, actions, rewards, rewards.sum(axis=1))
+
+
+# ----------------------------------------------------------------------------- renewal-reward analysis
+
+def _linear_costs(params: MachineParameters) -> tuple[float, float, float, float]:
+    if not isinstance(params, MachineParameters):
+        raise ValueError(f"params must be a MachineParameters, got {type(params).__name__}")
+    if params.maintenance_cost is not None:
+        raise ValueError("the closed forms hold for the linear cost c(s) = a + b s only "
+                         "(maintenance_cost must be None)")
+    return (float(params.replacement_price), float(params.cost_intercept), float(params.cost_slope),
+            float(params.wear_mean))
+
+
+def threshold_average_cost(params: MachineParameters, threshold) -> np.ndarray | float:
+    """Long-run average cost per year of "replace iff S_t >= theta" in the *continuous* model.
+
+    Renewal-reward argument (the horizon of ``params`` is ignored).  Call a cycle the stretch from
+    one replacement year to the next one, the replacement year included.  The replacement year
+    costs ``C + c(0)`` and leaves the wear ``Y_1 = X_1``; the machine is then kept in the years
+    of wear ``Y_k = X_1 + ... + X_k`` for as long as ``Y_k < theta``, paying ``c(Y_k)`` each.  The
+    partial sums of i.i.d. exponential increments of mean ``m`` are the points of a Poisson
+    process of rate ``1/m``, so the number N of kept years is Poisson with mean ``theta / m`` and
+    ``E sum_k Y_k 1{Y_k < theta} = int_0^theta y dy / m = theta^2 / (2 m)``.  With
+    ``c(s) = a + b s`` the cycle lasts ``1 + N`` years and costs ``C + a (1 + N) + b sum_k Y_k``,
+    hence (renewal-reward theorem)
+
+        g(theta) = a + (C + b theta^2 / (2 m)) / (1 + theta / m).
+
+    ``theta = 0`` replaces every year: ``g = C + a``.
+
+    Parameters
+    ----------
+    params : MachineParameters
+        With the linear cost (``maintenance_cost`` None).
+    threshold : float or array_like
+        theta >= 0 (finite).
+
+    Returns
+    -------
+    float or ndarray
+        The average cost (a positive number for positive costs), of the shape of ``threshold``.
+    """
+    C, a, b, m = _linear_costs(params)
+    theta = np.asarray(threshold, dtype=np.float64)
+    if np.any(~np.isfinite(theta)) or np.any(theta < 0):
+        raise ValueError("threshold must be finite and nonnegative")
+    g = a + (C + b * theta ** 2 / (2.0 * m)) / (1.0 + theta / m)
+    return float(g) if g.ndim == 0 else g
+
+
+def optimal_average_threshold(params: MachineParameters) -> tuple[float, float]:
+    """The threshold minimizing :func:`threshold_average_cost`, and the optimal average cost.
+
+    With ``u = theta / m``, ``g - a = (C + b m u^2 / 2) / (1 + u)``; setting its derivative to 0
+    gives ``u^2 + 2 u = 2 C / (b m)``, so ``theta* = m (sqrt(1 + 2 C / (b m)) - 1)``, and at the
+    optimum ``g* = a + b theta* = c(theta*)``: the optimal average cost is the maintenance cost at
+    the threshold.  Requires ``b > 0`` (with ``b = 0`` one never replaces).
+
+    Returns
+    -------
+    (float, float)
+        ``(theta*, g*)``.
+    """
+    C, a, b, m = _linear_costs(params)
+    if b <= 0:
+        raise ValueError("the cost slope must be positive (with b = 0 one never replaces)")
+    theta = m * (np.sqrt(1.0 + 2.0 * C / (b * m)) - 1.0)
+    return float(theta), float(a + b * theta)
+
+
+def effective_threshold(threshold, cell_width: float) -> np.ndarray | float:
+    """The continuous threshold that the grid rule "replace iff s_k >= theta" acts like.
+
+    The discrete model rounds the wear to the nearest grid point ``s_k = k delta``; the grid rule
+    replaces from the first point ``ceil(theta / delta) delta`` on, that is, in terms of the wear
+    before rounding, from ``ceil(theta / delta) delta - delta / 2`` (0 for ``theta <= 0``).  It is
+    within ``delta / 2`` of ``theta``, so that the grid's value of the rule is off by O(delta)
+    from ``g(theta)`` but only by O(delta^2) from ``g(effective_threshold)``.
+    """
+    delta = float(cell_width)
+    if not np.isfinite(delta) or delta <= 0:
+        raise ValueError(f"cell_width must be positive, got {cell_width}")
+    theta = np.asarray(threshold, dtype=np.float64)
+    first = np.ceil(theta / delta - 1e-9) * delta
+    out = np.maximum(first - delta / 2.0, 0.0)
+    return float(out) if out.ndim == 0 else out

@@ -8,11 +8,13 @@ import math
 import numpy as np
 import pytest
 
+from course.average_reward import gain_and_bias, relative_value_iteration
 from course.dp import backward_induction, evaluate
 from course.examples.machine_replacement import (KEEP, REPLACE, MachineParameters, discretize_machine,
-                                                 machine_replacement, replacement_thresholds,
-                                                 simulate_machine, threshold_policy, threshold_rule,
-                                                 wear_grid)
+                                                 effective_threshold, machine_replacement,
+                                                 optimal_average_threshold, replacement_thresholds,
+                                                 simulate_machine, threshold_average_cost,
+                                                 threshold_policy, threshold_rule, wear_grid)
 
 
 def _exp_mass(lo, hi, mean):
@@ -124,6 +126,108 @@ def test_simulator_on_a_fixed_rule_by_hand(rng):
     assert never.wear.shape == (n, 3) and np.all(np.diff(never.wear, axis=1) >= 0)
     se = never.returns.std() / math.sqrt(n)
     assert abs(never.returns.mean() + (1.0 + 1.0 + 0.5 * 2.0)) < 4 * se
+
+
+# ----------------------------------------------------------------------------- renewal-reward closed form
+
+RENEWAL_CASES = [  # (C, a, b, wear_mean, theta)
+    (5.0, 0.0, 1.0, 1.0, 3.0),
+    (3.0, 1.5, 0.5, 2.0, 2.5),
+    (2.0, -0.5, 2.0, 0.5, 0.7),
+]
+
+
+@pytest.mark.parametrize("C,a,b,mean,theta", RENEWAL_CASES)
+def test_threshold_average_cost_against_a_long_simulation_of_the_continuous_model(C, a, b, mean, theta):
+    # n machines run for BURN + T years under "replace iff wear >= theta"; each machine's cost per
+    # year over the last T years estimates g(theta).  The burn-in removes the start: the wear chain
+    # renews at every replacement (a cycle lasts 1 + Poisson(theta / mean) years) and forgets its
+    # start geometrically fast, so after BURN years its law is stationary up to a negligible term.
+    # The n per-machine averages are i.i.d.: the standard error is their std / sqrt(n), and the
+    # tolerance is 5 standard errors (a correct formula fails with probability below 1e-6).
+    n, burn, T = 2000, 100, 1000
+    params = MachineParameters(horizon=burn + T, replacement_price=C, wear_mean=mean,
+                               cost_intercept=a, cost_slope=b)
+    run = simulate_machine(params, threshold_rule(theta), n, np.random.default_rng(806))
+    per_year = -run.rewards[:, burn:].mean(axis=1)
+    estimate, se = per_year.mean(), per_year.std(ddof=1) / math.sqrt(n)
+    exact = threshold_average_cost(params, theta)
+    assert abs(estimate - exact) < 5 * se
+    # the test has power: the two natural slips of the derivation are rejected by far
+    m = mean
+    no_replacement_year = a + (C + b * theta ** 2 / (2 * m)) / (theta / m)       # cycle of N years
+    replacement_costs_C_only = (C + a * theta / m + b * theta ** 2 / (2 * m)) / (1 + theta / m)
+    assert abs(estimate - no_replacement_year) > 20 * se
+    if a != 0:
+        assert abs(estimate - replacement_costs_C_only) > 20 * se
+
+
+def test_threshold_average_cost_edge_cases_and_shapes():
+    params = MachineParameters(replacement_price=4.0, cost_intercept=1.0, cost_slope=1.0, wear_mean=2.0)
+    assert threshold_average_cost(params, 0.0) == pytest.approx(5.0)      # replace every year: C + c(0)
+    assert threshold_average_cost(params, 2.0) == pytest.approx(3.5)      # 1 + (4 + 4/4) / (1 + 1)
+    thetas = np.array([[0.0, 1.0], [2.0, 8.0]])
+    np.testing.assert_allclose(threshold_average_cost(params, thetas),
+                               [[threshold_average_cost(params, t) for t in row] for row in thetas])
+    free_wear = MachineParameters(replacement_price=3.0, cost_slope=0.0)   # b = 0: replacing only costs
+    assert np.all(np.diff(threshold_average_cost(free_wear, np.linspace(0, 10, 11))) < 0)
+    for bad in (-1.0, math.inf, math.nan):
+        with pytest.raises(ValueError):
+            threshold_average_cost(params, bad)
+    with pytest.raises(ValueError):
+        threshold_average_cost(MachineParameters(maintenance_cost=lambda s: s ** 2), 1.0)
+    with pytest.raises(ValueError):
+        optimal_average_threshold(free_wear)
+
+
+@pytest.mark.parametrize("C,a,b,mean", [(5.0, 0.0, 1.0, 1.0), (3.0, 0.0, 2.0, 1.0), (10.0, 1.5, 0.5, 2.0),
+                                        (0.7, -1.0, 3.0, 0.4), (0.0, 2.0, 1.0, 1.0)])
+def test_optimal_threshold_minimizes_the_average_cost_and_costs_c_of_theta(C, a, b, mean):
+    params = MachineParameters(replacement_price=C, cost_intercept=a, cost_slope=b, wear_mean=mean)
+    theta, g = optimal_average_threshold(params)
+    assert g == pytest.approx(threshold_average_cost(params, theta), rel=1e-12)
+    assert g == pytest.approx(a + b * theta, rel=1e-12)                # g* = c(theta*)
+    grid = np.linspace(0.0, 4 * theta + 4 * mean, 40001)
+    costs = threshold_average_cost(params, grid)
+    assert g <= costs.min() + 1e-12
+    assert abs(grid[np.argmin(costs)] - theta) <= grid[1] - grid[0]
+
+
+def test_effective_threshold_is_where_the_grid_rule_switches():
+    for theta, delta in [(3.0, 0.2), (3.05, 0.2), (0.0, 0.5), (0.3, 0.5), (2.3166, 0.1)]:
+        points = 0.0 + delta * np.arange(60)
+        first = points[np.argmax(points >= theta)]
+        assert effective_threshold(theta, delta) == pytest.approx(max(first - delta / 2, 0.0))
+    assert effective_threshold(3.0, 0.2) == pytest.approx(2.9)
+
+
+@pytest.mark.parametrize("theta", [3.0, 3.05, 1.23])
+def test_grid_average_cost_converges_to_the_closed_form(theta):
+    # The grid's gain of "replace from theta" tends to g(theta) as the cell width shrinks: the error
+    # is O(delta), from the threshold the grid rule really applies (effective_threshold), and only
+    # O(delta^2) once that threshold is used.
+    params = MachineParameters(replacement_price=5.0, cost_slope=1.0)
+    cap = 19.6
+    errors, shifted = [], []
+    deltas = (0.2, 0.1, 0.05, 0.025)
+    for delta in deltas:
+        mdp = discretize_machine(params, delta, cap)
+        rule = threshold_policy(wear_grid(params, delta, cap), theta, 1)[0]
+        grid_cost = -gain_and_bias(mdp, rule).gain
+        errors.append(abs(grid_cost - threshold_average_cost(params, theta)))
+        shifted.append(abs(grid_cost - threshold_average_cost(params, effective_threshold(theta, delta))))
+    slope = 1.0 + theta                                   # |g'(theta)| <= 1 + theta here (C = 5, b = m = 1)
+    for delta, e, s in zip(deltas, errors, shifted):
+        assert s <= 0.5 * delta ** 2
+        assert e <= slope * delta / 2 + 0.5 * delta ** 2
+    # second order indeed: halving delta divides the shifted error by about 4
+    assert shifted[-1] / deltas[-1] ** 2 == pytest.approx(shifted[-2] / deltas[-2] ** 2, rel=0.1)
+    assert errors[-1] < 0.005 and shifted[-1] < 3e-4
+    # the optimum: the grid's optimal gain is within O(delta^2) of g* = c(theta*)
+    _, g_star = optimal_average_threshold(params)
+    for delta in (0.2, 0.1):
+        rvi = relative_value_iteration(discretize_machine(params, delta, cap))
+        assert abs(-rvi.gain - g_star) <= 0.2 * delta ** 2
 
 
 @pytest.mark.parametrize("make", [

@@ -290,7 +290,7 @@ def markdown(rows: list[QuestionRow]) -> str:
            "a test checks that this page is up to date. *By the kit* marks a question whose",
            "solution only calls the kit (`grader/question_table.py` states the rule); at most",
            f"{MAX_KIT_SHARE:.0%} of a session's points may go to such questions.", ""]
-    for session in dict.fromkeys(r.session for r in rows):
+    for session in sorted({r.session for r in rows}):
         mine = [r for r in rows if r.session == session]
         total = sum(r.points for r in mine)
         by_kit = sum(r.points for r in mine if r.by_kit)
@@ -305,7 +305,7 @@ def markdown(rows: list[QuestionRow]) -> str:
         out.append("")
     out += ["## Chapter 1 items and where they are graded", "", "| item | questions |", "|---|---|"]
     for item in REQUIRED_ITEMS:
-        where = [f"{r.session} {r.question}" for r in rows if item in book_items(r.book)]
+        where = sorted(f"{r.session} {r.question}" for r in rows if item in book_items(r.book))
         out.append(f"| {item} | {', '.join(where) or '**none**'} |")
     return "\n".join(out) + "\n"
 

@@ -59,7 +59,7 @@ import numpy as np
 
 from .checks import as_generator
 from .distribution import Distribution, merge_close_values
-from .dp import _q_unmasked, evaluate, occupation_measures
+from .dp import evaluate
 from .kernels import kernel_rows
 from .laws import return_distribution
 from .mdp import FiniteMDP
@@ -193,15 +193,8 @@ def exact_gradient(mdp: FiniteMDP, theta) -> np.ndarray:
     ndarray, shape (H, S, A)
         0-based t; zero on forbidden actions and on states of probability zero.
     """
-    pi = _policy(mdp, theta)
-    H, S, A = mdp.horizon, mdp.n_states, mdp.n_actions
-    V = evaluate(mdp, pi)
-    advantage = np.empty((H, S, A))
-    for t in range(H):
-        # forbidden actions keep a finite Q here: their occupation measure 0 then zeroes them
-        _q_unmasked(mdp, t, V[t + 1], out=advantage[t])
-        advantage[t] -= V[t][:, None]
-    return occupation_measures(mdp, pi) * advantage
+    pi = _policy(mdp, theta)[None]                     # the case R = 1 of the runs' gradient
+    return _exact_gradient_runs(mdp, pi, _evaluate_runs(mdp, pi))[0]
 
 
 def expected_utility_gradient(mdp: FiniteMDP, theta, utility: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:

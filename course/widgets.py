@@ -155,10 +155,13 @@ def png_from_rgba(rgba: np.ndarray, level: int = 1) -> bytes:
     if rgba.dtype != np.uint8 or rgba.ndim != 3 or rgba.shape[2] != 4 or 0 in rgba.shape[:2]:
         raise ValueError(f"rgba must be a non-empty (h, w, 4) array of uint8, got {rgba.dtype} {rgba.shape}")
     height, width = rgba.shape[:2]
-    opaque = bool((rgba[:, :, 3] == 255).all())
-    pixels = rgba[:, :, :3] if opaque else rgba
-    rows = np.zeros((height, 1 + width * pixels.shape[2]), dtype=np.uint8)   # filter byte 0: none
-    rows[:, 1:] = pixels.reshape(height, -1)
+    opaque = bool(rgba[:, :, 3].min() == 255)
+    channels = 3 if opaque else 4
+    rows = np.empty((height, 1 + width * channels), dtype=np.uint8)
+    rows[:, 0] = 0                                       # each row's filter byte: none
+    body = rows[:, 1:]
+    body.shape = (height, width, channels)               # a view of the rows (raises if it cannot be)
+    body[...] = rgba[:, :, :channels]                    # one strided copy, no intermediate array
 
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))

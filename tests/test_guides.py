@@ -6,7 +6,11 @@ fresh copy of the kit, in a fresh virtual environment that sees the installed pa
 ``pip install -e .`` installs the copy without touching the environment of the tests, and
 downloads nothing the tests' environment already has). A command ending with ``&`` is started
 in the background and stopped at the end, as it would be by closing its terminal; ``jupyter
-lab`` is started, asked for a notebook over HTTP, then stopped.
+lab`` is started, asked for a notebook over HTTP, then stopped. A command started in the
+background must still be running when the guide ends (a scheduler that could not start fails
+the test with its own error). Dask's port 8786 is replaced by a free port, so that two runs of
+the tests on one machine never share a Dask scheduler, whose workers would run the other run's
+copy of the kit.
 
 The other fenced blocks are examples of code or metadata, not commands: their language must be
 one of :data:`EXAMPLE_LANGUAGES`, so that an unmarked block cannot hide an untested command.
@@ -19,6 +23,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -37,6 +42,9 @@ COMMAND_TIMEOUT = 600
 _FENCE = re.compile(r"^```(\S*)\s*$")
 _IMAGE = re.compile(r"!\[[^\]]*\]\(([^)\s]+)\)")
 _SERVER_URL = re.compile(r"(http://(?:127\.0\.0\.1|localhost):(\d+)/\S*token=(\w+))")
+#: Dask's usual scheduler port, used by the instructors' guide; each run of a guide takes a free
+#: port instead (see the module docstring).
+_DASK_PORT = re.compile(r"\b8786\b")
 
 
 def fenced_blocks(text: str) -> list[tuple[str, list[str]]]:
@@ -130,7 +138,7 @@ class GuideRun:
     """Runs a guide's commands in a folder, keeping its background processes until ``close``."""
 
     def __init__(self, kit: Path, env: dict):
-        self.kit, self.env, self.background = kit, env, []
+        self.kit, self.env, self.background, self.detached = kit, env, [], []
 
     def _start(self, command: str, name: str):
         log = open(self.kit.parent / f"{name}.log", "w+")
@@ -141,7 +149,8 @@ class GuideRun:
 
     def run(self, command: str) -> None:
         if command.endswith("&"):
-            self._start(command[:-1].strip(), f"background-{len(self.background)}")
+            self.detached.append(
+                (command, *self._start(command[:-1].strip(), f"background-{len(self.background)}")))
         elif command.startswith("jupyter lab"):
             self._jupyter_lab(command)
         else:
@@ -180,21 +189,37 @@ class GuideRun:
                 os.killpg(process.pid, signal.SIGKILL)
                 process.wait()
 
+    def check_background(self) -> None:
+        """Fail if a command started in the background has already exited (it failed)."""
+        for command, process, log in self.detached:
+            if process.poll() is not None:
+                log.seek(0)
+                raise AssertionError(f"`{command}` exited with {process.returncode} before the end "
+                                     f"of the guide:\n{log.read()[-3000:]}")
+
     def close(self) -> None:
         for process, log in self.background:
             self._stop(process)
             log.close()
 
 
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
 def _run_guide(guide: str, folder: Path) -> Path:
     kit, env = fresh_kit(folder)
     runner = GuideRun(kit, env)
+    port = str(_free_port())
     try:
         for command in guide_commands((ROOT / guide).read_text(encoding="utf-8")):
             assert not command.startswith(("cd ", "source ", "export ")), (
                 f"{guide}: `{command}` would change the state of the shell, which each command "
                 "of the tests starts afresh")
-            runner.run(command)
+            runner.run(_DASK_PORT.sub(port, command))
+        runner.check_background()
     finally:
         runner.close()
     return kit

@@ -19,11 +19,14 @@ browser, with a fresh page per session). For each session it
   Notebook*), opens it again without running anything and checks that every panel shows a
   figure and that no "Error displaying widget" appears.
 
-JupyterLab runs with a private settings folder where two settings differ from the defaults:
-the widget manager saves the widget state in the notebook on save (the setting "Save Jupyter
-widget state in notebooks" of the students' guide), and the notebook attaches all its cells to
-the page (``windowingMode: none``) so that the test can find every panel; news fetching is off
-(the network is closed).
+The widget manager saves the widget state in the notebook on save (*Save Widget State
+Automatically*) because the kit's install turns it on, as it does for students: the file
+``jupyter-config/cr15-course-kit.json``, installed by ``pip install -e .`` as
+``{sys.prefix}/share/jupyter/lab/settings/overrides.d/cr15-course-kit.json``, changes the
+setting's default; the test checks that the server reads it (its settings API gives the default
+True) and sets nothing itself. JupyterLab runs with a private user settings folder that holds
+two settings: the notebook attaches all its cells to the page (``windowingMode: none``) so that
+the test can find every panel, and news fetching is off (the network is closed).
 
 Screenshots land in ``browser-screenshots/lab-<name>-<width>.png``; with
 ``COURSE_KIT_DOCS_IMAGES`` set, a few panels are copied there for the guides. Without Chromium,
@@ -38,6 +41,7 @@ import secrets
 import shutil
 import sys
 import time
+import urllib.request
 from pathlib import Path
 
 import pytest
@@ -59,10 +63,13 @@ REDRAW_TIMEOUT = 30       # seconds for an image to change after a slider move
 REOPEN_TIMEOUT = 60       # seconds for the reopened notebook to show its figures
 #: Panels copied for the guides: (session, panel index, width).
 DOCS_PANELS = (("bakery", 0, 1280), ("treatments", 0, 1920))
+#: The widget manager's setting that the kit's install turns on, and the file that does it.
+WIDGET_PLUGIN = "@jupyter-widgets/jupyterlab-manager:plugin"
+KIT_OVERRIDES = Path(sys.prefix) / "share" / "jupyter" / "lab" / "settings" / "overrides.d" / "cr15-course-kit.json"
 
-#: The user settings of the test's JupyterLab (see the module docstring).
+#: The user settings of the test's JupyterLab (see the module docstring); the widget state is
+#: saved by the default that the kit installs, not by a user setting.
 LAB_SETTINGS = {
-    "@jupyter-widgets/jupyterlab-manager/plugin.jupyterlab-settings": {"saveState": True},
     "@jupyterlab/notebook-extension/tracker.jupyterlab-settings": {"windowingMode": "none"},
     "@jupyterlab/apputils-extension/notification.jupyterlab-settings": {"fetchNews": "false",
                                                                         "checkForUpdates": False},
@@ -98,9 +105,18 @@ def lab(tmp_path_factory):
         command.append("--allow-root")
     log_path = home / "lab.log"
     url = f"http://127.0.0.1:{port}"
+    assert KIT_OVERRIDES.is_file(), (f"the kit's JupyterLab settings are not installed ({KIT_OVERRIDES} is "
+                                     "missing): install the kit with pip install -e '.[test]'")
     with serving("JupyterLab", command, cwd=folder, env=env, log_path=log_path,
                  ready_url=f"{url}/api/status?token={token}", start_timeout=SERVER_START,
                  interval=0.5):
+        # the server gives the widget manager the kit's default: the widget state is saved
+        with urllib.request.urlopen(f"{url}/lab/api/settings/{WIDGET_PLUGIN}?token={token}", timeout=30) as answer:
+            plugin = json.load(answer)
+        assert plugin["schema"]["properties"]["saveState"]["default"] is True, (
+            f"JupyterLab does not read the kit's default for {WIDGET_PLUGIN} from {KIT_OVERRIDES}: "
+            f"saveState defaults to {plugin['schema']['properties']['saveState'].get('default')!r}")
+        assert "saveState" not in (plugin.get("raw") or ""), "the test must not set saveState itself"
         yield url, token, folder, log_path
 
 

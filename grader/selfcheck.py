@@ -98,9 +98,11 @@ def _type_ok(x, wanted: str) -> bool:
 
 def _is_choice(x, choice) -> bool:
     """Whether ``x`` is the allowed answer ``choice`` (a str, an int or a bool)."""
-    if isinstance(choice, (bool, str)):
-        return type(x) in (type(choice), np.bool_ if isinstance(choice, bool) else str) and x == choice
-    return _is_number(x) and not isinstance(x, (bool, np.bool_)) and float(x) == choice
+    if isinstance(choice, str):
+        return isinstance(x, str) and x == choice                 # numpy's str_ is a str too
+    if isinstance(choice, bool):
+        return isinstance(x, (bool, np.bool_)) and bool(x) == choice
+    return _is_number(x) and float(x) == choice
 
 
 def _spec_problems(x, public: dict, what: str, tol: float) -> tuple[list[str], list[str]]:

@@ -125,6 +125,7 @@ def test_self_check_in_a_real_kernel_passes_on_the_solution(tmp_path):
 
 @pytest.mark.parametrize("value, ok, words", [
     ("b", True, "passes the public checks"),
+    (np.str_("c"), True, "passes the public checks"),
     ("e", False, "should be one of 'a', 'b', 'c'"),
     ("B", False, "should be one of"),
     (None, False, "still None"),

@@ -10,7 +10,9 @@ callback (compute, update the artists in place, redraw the PNG).  The script pri
 figure and slider, the median and the worst update time against its target: 100 ms for a slider
 with ``continuous_update=True`` (it redraws while dragged), 300 ms for one with
 ``continuous_update=False`` (it redraws once, on release); then the worst median over all the
-sliders and over the continuous ones.
+sliders and over the continuous ones.  After the last move of each slider it also checks that
+the panel's PNG has exactly the pixels of ``savefig`` (the panel's cached text glyphs and PNG
+writer must not change one), and it exits with status 1 if one differs.
 """
 
 from __future__ import annotations
@@ -28,8 +30,9 @@ matplotlib.use("Agg")
 
 import nbformat  # noqa: E402
 import numpy as np  # noqa: E402
+from PIL import Image  # noqa: E402
 
-from course.widgets import Interactive  # noqa: E402
+from course.widgets import PIXEL_RATIO, Interactive  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET = 0.100            # seconds, median of a slider that redraws while it is dragged
@@ -66,7 +69,19 @@ def slider_values(widget, moves: int = MOVES) -> list:
     return [v.item() for v in values if v != widget.value] or [widget.value]
 
 
-def time_interactive(ui: Interactive) -> list[tuple[str, float, float, bool]]:
+def decoded(png: bytes) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGBA"))
+
+
+def same_as_savefig(ui: Interactive) -> bool:
+    """Whether the panel's last PNG has the pixels of ``savefig`` at the panel's resolution."""
+    buffer = io.BytesIO()
+    fig = ui.figure.fig
+    fig.savefig(buffer, format="png", dpi=PIXEL_RATIO * fig.dpi)
+    return bool(np.array_equal(decoded(ui.png), decoded(buffer.getvalue())))
+
+
+def time_interactive(ui: Interactive) -> list[tuple[str, float, float, bool, bool]]:
     rows = []
     for name, widget in ui.sliders.items():
         start_value = widget.value
@@ -78,15 +93,17 @@ def time_interactive(ui: Interactive) -> list[tuple[str, float, float, bool]]:
             elapsed = time.perf_counter() - t0
             if len(ui.timings) > before:
                 seconds.append(elapsed)
+        exact = same_as_savefig(ui)
         widget.value = start_value
         if seconds:
-            rows.append((name, float(np.median(seconds)), float(np.max(seconds)), bool(widget.continuous_update)))
+            rows.append((name, float(np.median(seconds)), float(np.max(seconds)), bool(widget.continuous_update), exact))
     return rows
 
 
 def main(paths: list[str]) -> int:
     notebooks = [Path(p) for p in paths] or sorted((ROOT / "solutions").glob("*.ipynb"))
     worst = worst_all = 0.0
+    inexact = 0
     for path in notebooks:
         t0 = time.perf_counter()
         namespace = run_notebook(path)
@@ -94,9 +111,11 @@ def main(paths: list[str]) -> int:
         interactives = [(k, v) for k, v in namespace.items() if isinstance(v, Interactive)]
         print(f"{path.name}: executed in {run_time:.1f} s, {len(interactives)} interactive figure(s)")
         for key, ui in interactives:
-            for name, median, top, continuous in time_interactive(ui):
+            for name, median, top, continuous, exact in time_interactive(ui):
                 target = TARGET if continuous else RELEASE_TARGET
                 status = ("ok" if median <= target else "SLOW") + ("" if continuous else ", on release")
+                status += "" if exact else ", PIXELS DIFFER FROM SAVEFIG"
+                inexact += not exact
                 if continuous:
                     worst = max(worst, median)
                 worst_all = max(worst_all, median)
@@ -104,7 +123,8 @@ def main(paths: list[str]) -> int:
                       f"  ratio to target {median / target:4.2f}  [{status}]")
     print(f"worst median over continuous sliders: {worst * 1e3:.1f} ms (target {TARGET * 1e3:.0f} ms)")
     print(f"worst median over all sliders: {worst_all * 1e3:.1f} ms (target {RELEASE_TARGET * 1e3:.0f} ms)")
-    return 0
+    print(f"sliders whose last PNG differs from savefig: {inexact}")
+    return 1 if inexact else 0
 
 
 if __name__ == "__main__":

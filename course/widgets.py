@@ -22,8 +22,9 @@ How the figure is shown depends on the matplotlib backend:
 - with any other backend (the default inline backend, or Agg without a notebook)
   the figure is rendered to PNG in an ``ipywidgets.Image`` after each change,
   which costs a single draw and works headless (the pixels of ``savefig``, drawn by
-  an Agg canvas that the panel keeps and written by :func:`png_from_rgba`: about a
-  quarter faster than ``savefig``).  The figure is then closed in pyplot so that the
+  a :class:`course.render.PanelCanvas` that the panel keeps, which reuses the glyph
+  images of unchanged texts, and written by :func:`png_from_rgba`: about twice as
+  fast as ``savefig``).  The figure is then closed in pyplot so that the
   inline backend does not show a second, static copy at the end of the cell; the
   figure object itself stays usable.  Build the figure and the interactive object in
   the same cell, or the inline backend will already have shown the figure once at the
@@ -45,17 +46,16 @@ import base64
 import html
 import inspect
 import io
-import struct
 import time
-import zlib
 from collections import deque
 from collections.abc import Callable, Mapping
 
 import ipywidgets
 import numpy as np
 from IPython import get_ipython
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+
+from .render import PanelCanvas, png_from_rgba
 
 __all__ = ["slider", "interactive_figure", "Interactive", "Panel", "png_from_rgba", "PIXEL_RATIO", "DESCRIPTION_WIDTH"]
 
@@ -130,45 +130,6 @@ def slider(name, value, min, max, step, *, kind="float", description=None, conti
         value=float(value), min=float(min), max=float(max), step=float(step),
         readout_format=f".{_decimals(step)}f", **common,
     )
-
-
-def png_from_rgba(rgba: np.ndarray, level: int = 1) -> bytes:
-    """A PNG image of an (h, w, 4) uint8 array of RGBA pixels, written directly with zlib.
-
-    The image is stored as RGB when every pixel is opaque (as for a figure with an opaque
-    background) and as RGBA otherwise; either way it decodes to exactly these pixels.  Rows are
-    stored unfiltered and compressed at ``level`` (1: fast): for figures, mostly flat colours,
-    the file is about as small as with Pillow's adaptive filters and is written about three
-    times faster.
-
-    Parameters
-    ----------
-    rgba : ndarray of uint8, shape (h, w, 4)
-    level : int, default 1
-        zlib compression level, 0 to 9.
-
-    Returns
-    -------
-    bytes
-    """
-    rgba = np.asarray(rgba)
-    if rgba.dtype != np.uint8 or rgba.ndim != 3 or rgba.shape[2] != 4 or 0 in rgba.shape[:2]:
-        raise ValueError(f"rgba must be a non-empty (h, w, 4) array of uint8, got {rgba.dtype} {rgba.shape}")
-    height, width = rgba.shape[:2]
-    opaque = bool(rgba[:, :, 3].min() == 255)
-    channels = 3 if opaque else 4
-    rows = np.empty((height, 1 + width * channels), dtype=np.uint8)
-    rows[:, 0] = 0                                       # each row's filter byte: none
-    body = rows[:, 1:]
-    body.shape = (height, width, channels)               # a view of the rows (raises if it cannot be)
-    body[...] = rgba[:, :, :channels]                    # one strided copy, no intermediate array
-
-    def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
-
-    header = struct.pack(">IIBBBBB", width, height, 8, 2 if opaque else 6, 0, 0, 0)
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header)
-            + chunk(b"IDAT", zlib.compress(rows.data, level)) + chunk(b"IEND", b""))
 
 
 class Panel(ipywidgets.VBox):
@@ -379,11 +340,12 @@ class Interactive:
         """The figure drawn at :data:`PIXEL_RATIO` times its dpi, as PNG bytes.
 
         The pixels are those of ``fig.savefig(format="png", dpi=PIXEL_RATIO * fig.dpi)`` with the
-        default savefig settings, obtained faster: the figure is drawn by one Agg canvas kept
-        for the panel (its renderer, and so matplotlib's cache of text sizes, survives from one
-        move to the next, where ``savefig`` starts a new one each time), and the pixels are
-        written by :func:`png_from_rgba` instead of Pillow's adaptive PNG filters, which take
-        about three times longer for the same size.  The figure keeps its own canvas and dpi.
+        default savefig settings, obtained faster: the figure is drawn by one
+        :class:`course.render.PanelCanvas` kept for the panel (its renderer keeps the glyph
+        images of the texts it drew, and matplotlib's cache of text sizes, from one move to the
+        next, where ``savefig`` starts a new renderer each time), and the pixels are written by
+        :func:`png_from_rgba` instead of Pillow's adaptive PNG filters, which take about three
+        times longer for the same size.  The figure keeps its own canvas and dpi.
         """
         fig = self.figure.fig
         if not isinstance(fig, Figure):                     # any other figure object: its savefig
@@ -392,7 +354,7 @@ class Interactive:
             return buffer.getvalue()
         own_canvas, dpi = fig.canvas, fig.dpi
         if self._agg is None or self._agg.figure is not fig:
-            self._agg = FigureCanvasAgg(fig)                # which makes itself fig.canvas ...
+            self._agg = PanelCanvas(fig)                    # which makes itself fig.canvas ...
             fig.set_canvas(own_canvas)                      # ... until the figure gets its own back
         try:
             fig.set_canvas(self._agg)

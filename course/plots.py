@@ -5,8 +5,8 @@ the figures below are never rebuilt on a parameter change.  Each function draws
 its figure once, with matplotlib's object-oriented API, and returns a small
 object holding ``fig``, ``ax`` and the named ``artists``; its ``update(...)``
 method hands new data to those artists (``set_verts``, ``set_data``,
-``set_UVC``, ``set_segments`` ...) and rescales the axes, after which one
-``fig.canvas.draw()`` (or ``draw_idle()``) shows the change.
+``set_array``, ``set_UVC``, ``set_segments`` ...) and rescales the axes, after
+which one ``fig.canvas.draw()`` (or ``draw_idle()``) shows the change.
 
 Figures
 -------
@@ -107,6 +107,21 @@ def _padded_limits(lo: float, hi: float, frac: float = 0.05) -> tuple[float, flo
         return lo - half, hi + half
     pad = frac * (hi - lo)
     return lo - pad, hi + pad
+
+
+def _cell_mesh(ax, x0: float, y0: float, values: np.ndarray, **kwargs):
+    """A QuadMesh of unit cells colored by ``values`` (shape (ny, nx)).
+
+    Cell ``values[i, j]`` spans [x0 + j, x0 + j + 1] x [y0 + i, y0 + i + 1], so the
+    first row is at the bottom.  Drawn without antialiasing and without edges: the
+    same look as ``imshow(..., interpolation="nearest")`` but much cheaper to redraw
+    at a high dpi, since nothing is resampled.  ``kwargs`` go to ``ax.pcolormesh``.
+    """
+    ny, nx = values.shape
+    return ax.pcolormesh(
+        x0 + np.arange(nx + 1.0), y0 + np.arange(ny + 1.0), values,
+        shading="flat", antialiased=False, edgecolors="none", **kwargs,
+    )
 
 
 class UpdatableFigure:
@@ -360,7 +375,9 @@ class GridWorldFigure(UpdatableFigure):
     Attributes
     ----------
     artists : dict
-        ``"values"`` (AxesImage, array (m, n), origin lower), ``"policy"`` (Quiver, one
+        ``"values"`` (QuadMesh of m x n unit cells, array (m, n): ``values[row - 1,
+        col - 1]`` colors the cell centered at (x, y) = (col, row), row 1 at the bottom;
+        hidden until values are shown), ``"policy"`` (Quiver, one
         arrow per cell, masked where no arrow is drawn), ``"trajectories"``
         (LineCollection, one polyline per trajectory), ``"pit"`` (PolyCollection),
         ``"sink"`` (Rectangle or None), ``"labels"`` (dict of Text: ``"E"``, ``"S"``,
@@ -406,14 +423,14 @@ class GridWorldFigure(UpdatableFigure):
         m, n = self.shape
         arr = _float_array(values, "values", allow_nan=True)
         _check_shape(arr, (m, n), "values")
-        image = self.artists["values"]
-        image.set_data(arr)
+        mesh = self.artists["values"]
+        mesh.set_array(arr)
         finite = arr[np.isfinite(arr)]
         lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
-        image.set_clim(lo, hi if hi > lo else lo + 1e-12)
-        if not image.get_visible():
-            image.set_visible(True)
-            self.artists["colorbar"] = self.fig.colorbar(image, ax=self.ax, shrink=0.8)
+        mesh.set_clim(lo, hi if hi > lo else lo + 1e-12)
+        if not mesh.get_visible():
+            mesh.set_visible(True)
+            self.artists["colorbar"] = self.fig.colorbar(mesh, ax=self.ax, shrink=0.8)
 
     def _set_policy(self, policy) -> None:
         m, n = self.shape
@@ -489,8 +506,8 @@ def grid_world(
     shape : (int, int)
         (m, n): m rows and n columns.
     values : array_like, shape (m, n), optional
-        ``values[row - 1, col - 1]`` colors cell (row, col) (image with origin lower and
-        a colorbar); nan leaves a cell blank.
+        ``values[row - 1, col - 1]`` colors cell (row, col) (a QuadMesh of unit cells,
+        row 1 at the bottom, with a colorbar); nan leaves a cell blank.
     policy : array_like of int, shape (m, n), optional
         ``policy[row - 1, col - 1]`` is the action index chosen in that cell, drawn as an
         arrow along its displacement.  A negative or masked entry draws no arrow; the
@@ -545,11 +562,8 @@ def grid_world(
         rng = np.random.default_rng(rng)
 
     fig, ax = _new_axes(ax, (1.0 + 0.9 * n, 1.2 + 0.9 * m))
-    image = ax.imshow(
-        np.zeros((m, n)), origin="lower", extent=(0.5, n + 0.5, 0.5, m + 0.5),
-        cmap=cmap, interpolation="nearest", zorder=0,
-    )
-    image.set_visible(False)
+    mesh = _cell_mesh(ax, 0.5, 0.5, np.zeros((m, n)), cmap=cmap, zorder=0)  # cell (row, col) at (col, row)
+    mesh.set_visible(False)
 
     xs, ys = np.arange(0.5, n + 1.0), np.arange(0.5, m + 1.0)
     borders = [np.array([[x, 0.5], [x, m + 0.5]]) for x in xs] + [np.array([[0.5, y], [n + 0.5, y]]) for y in ys]
@@ -605,7 +619,7 @@ def grid_world(
     no_arrow = in_pit.copy()
     if exit_cell is not None:
         no_arrow[exit_cell[0] - 1, exit_cell[1] - 1] = True
-    artists = {"values": image, "policy": quiver, "trajectories": traj_art, "pit": pit_art, "sink": sink_box, "labels": labels}
+    artists = {"values": mesh, "policy": quiver, "trajectories": traj_art, "pit": pit_art, "sink": sink_box, "labels": labels}
     figure = GridWorldFigure(
         fig, ax, artists, shape=(m, n), no_arrow=no_arrow, actions=actions,
         sink_center=sink_center, rng=rng, jitter=jitter,
@@ -631,13 +645,15 @@ def _discrete_style(lo: int, hi: int, cmap):
 
 
 class HeatmapFigure(UpdatableFigure):
-    """A (time, state) array as an image (made by :func:`heatmap`).
+    """A (time, state) array as a grid of colored cells (made by :func:`heatmap`).
 
     Attributes
     ----------
     artists : dict
-        ``"image"`` (AxesImage holding ``array.T``, shape (S, T), origin lower) and
-        ``"colorbar"``.
+        ``"image"`` (QuadMesh of T x S unit cells holding ``array.T``, shape (S, T):
+        ``array[t, s]`` colors the cell centered at (x, y) = (t, s), edges at -0.5,
+        0.5, ..., T - 0.5 and -0.5, ..., S - 0.5) and ``"colorbar"``.  An update to
+        another shape replaces the mesh by a new one.
     discrete : bool
         Whether the array is an integer policy with one color per value.
     """
@@ -651,6 +667,11 @@ class HeatmapFigure(UpdatableFigure):
     def update(self, array) -> None:
         """Show another array, possibly of another shape; the colors are rescaled.
 
+        On the same shape the data of ``artists["image"]`` is replaced; on another
+        shape (a QuadMesh cannot change its shape) that mesh is removed and a new one,
+        with the same colormap, norm and zorder, takes its place in ``artists["image"]``,
+        the colorbar follows it and the axis limits become the new cell edges.
+
         Parameters
         ----------
         array : array_like, shape (T, S)
@@ -660,12 +681,10 @@ class HeatmapFigure(UpdatableFigure):
         arr = _check_heatmap_array(array, self.discrete)
         image = self.artists["image"]
         n_times, n_states = arr.shape
-        image.set_data(arr.T)
-        extent = (-0.5, n_times - 0.5, -0.5, n_states - 0.5)
-        if tuple(image.get_extent()) != extent:
-            image.set_extent(extent)
-            self.ax.set_xlim(extent[0], extent[1])
-            self.ax.set_ylim(extent[2], extent[3])
+        if image.get_array().shape == (n_states, n_times):
+            image.set_array(arr.T)
+        else:
+            image = self._replace_mesh(arr)
         if self.discrete:
             finite = arr[np.isfinite(arr)]
             lo, hi = (int(finite.min()), int(finite.max())) if finite.size else (0, 0)
@@ -682,6 +701,21 @@ class HeatmapFigure(UpdatableFigure):
             lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
             image.set_clim(lo, hi if hi > lo else lo + 1e-12)
 
+    def _replace_mesh(self, arr: np.ndarray):
+        """A new mesh of the shape of ``arr`` (T, S) in place of the old one, colorbar included."""
+        old, colorbar = self.artists["image"], self.artists["colorbar"]
+        old.remove()
+        old.callbacks.disconnect(old.colorbar_cid)
+        mesh = _cell_mesh(self.ax, -0.5, -0.5, arr.T, cmap=old.cmap, norm=old.norm, zorder=old.get_zorder())
+        # what fig.colorbar does to its mappable: later set_clim / set_norm calls reach the colorbar
+        mesh.colorbar, mesh.colorbar_cid = colorbar, mesh.callbacks.connect("changed", colorbar.update_normal)
+        colorbar.update_normal(mesh)
+        self.artists["image"] = mesh
+        n_times, n_states = arr.shape
+        self.ax.set_xlim(-0.5, n_times - 0.5)
+        self.ax.set_ylim(-0.5, n_states - 0.5)
+        return mesh
+
 
 def _check_heatmap_array(array, discrete: bool) -> np.ndarray:
     arr = _float_array(array, "array", allow_nan=not discrete)
@@ -695,9 +729,10 @@ def _check_heatmap_array(array, discrete: bool) -> np.ndarray:
 def heatmap(array, *, xlabel, ylabel, ax=None, cmap=None, discrete=False, title=None) -> HeatmapFigure:
     """Draw a value or a policy against time and state.
 
-    ``array[t, s]`` is shown at x = t, y = s (time on the x axis, state on the y
-    axis, both 0-based as in the code: row t of a value array (H + 1, S) is the
-    book's time t + 1), with a colorbar.
+    ``array[t, s]`` colors the unit cell centered at x = t, y = s (time on the x
+    axis, state on the y axis, both 0-based as in the code: row t of a value array
+    (H + 1, S) is the book's time t + 1), with a colorbar.  The cells are a QuadMesh
+    (``artists["image"]``) holding ``array.T``, of shape (S, T).
 
     Parameters
     ----------
@@ -718,8 +753,8 @@ def heatmap(array, *, xlabel, ylabel, ax=None, cmap=None, discrete=False, title=
     Returns
     -------
     HeatmapFigure
-        With ``fig``, ``ax``, ``artists`` (``"image"``, ``"colorbar"``) and
-        ``update(array)``.
+        With ``fig``, ``ax``, ``artists`` (``"image"``: the QuadMesh, array (S, T);
+        ``"colorbar"``) and ``update(array)``.
 
     Raises
     ------
@@ -729,10 +764,9 @@ def heatmap(array, *, xlabel, ylabel, ax=None, cmap=None, discrete=False, title=
     arr = _check_heatmap_array(array, discrete)
     fig, ax = _new_axes(ax, (6.4, 4.0))
     n_times, n_states = arr.shape
-    image = ax.imshow(
-        np.zeros((n_states, n_times)), origin="lower", aspect="auto", interpolation="nearest",
-        extent=(-0.5, n_times - 0.5, -0.5, n_states - 0.5), cmap=None if discrete else (cmap or "viridis"),
-    )
+    # cell (t, s) centered at (t, s); zorder 0, below lines and text, as an image would be
+    image = _cell_mesh(ax, -0.5, -0.5, np.zeros((n_states, n_times)), cmap=None if discrete else (cmap or "viridis"), zorder=0)
+    ax.set_aspect("auto")
     colorbar = fig.colorbar(image, ax=ax)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)

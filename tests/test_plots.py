@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from hypothesis import given, settings  # noqa: E402
+from matplotlib.collections import QuadMesh  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from course import plots  # noqa: E402
@@ -75,6 +76,20 @@ def line_x(line):
     xs = np.asarray(line.get_xdata(), dtype=float)
     assert np.all(xs == xs[0])
     return xs[0]
+
+
+def mesh_edges(mesh):
+    """Cell edges (x of the columns, y of the rows) of a rectilinear QuadMesh.
+
+    ``get_coordinates()`` is (ny + 1, nx + 1, 2): the corners of cell ``array[i, j]``
+    are the points [i:i+2, j:j+2]; every row of corners must share the same x and
+    every column the same y.
+    """
+    coords = mesh.get_coordinates()
+    xs, ys = coords[0, :, 0], coords[:, 0, 1]
+    np.testing.assert_array_equal(coords[..., 0], np.broadcast_to(xs, coords.shape[:2]))
+    np.testing.assert_array_equal(coords[..., 1], np.broadcast_to(ys[:, None], coords.shape[:2]))
+    return xs, ys
 
 
 def pixel_rgba(fig, ax, x, y):
@@ -226,18 +241,27 @@ PIT = [(1, c) for c in range(2, N)]
 HIKE = dict(pit=PIT, exit=(1, N), start=(1, 1))
 
 
-def test_grid_world_values_image_has_row_one_at_the_bottom():
+def test_grid_world_values_mesh_has_row_one_at_the_bottom():
     values = np.arange(M * N, dtype=float).reshape(M, N)
+    values[2, 3] = np.nan  # cell (3, 4) left blank
     fig = plots.grid_world((M, N), values=values, **HIKE)
-    image = fig.artists["values"]
-    np.testing.assert_array_equal(image.get_array(), values)
-    assert image.origin == "lower"
+    mesh = fig.artists["values"]
+    assert isinstance(mesh, QuadMesh) and mesh.get_zorder() == 0
+    assert mesh.get_array().shape == (M, N)
+    np.testing.assert_array_equal(mesh.get_array(), values)
+    # values[i, j] spans x in [j + 0.5, j + 1.5] and y in [i + 0.5, i + 1.5]: cell (i + 1, j + 1) at (col, row)
+    xs, ys = mesh_edges(mesh)
+    np.testing.assert_array_equal(xs, np.arange(0.5, N + 1.0))
+    np.testing.assert_array_equal(ys, np.arange(0.5, M + 1.0))
     # rendered color at the center of cells (row, col) = values[row - 1, col - 1]
-    for row, col in [(1, 1), (M, 1), (M, N), (2, 3)]:
-        expected = np.array(image.cmap(image.norm(values[row - 1, col - 1])))
+    for row, col in [(1, 1), (M, 1), (M, N), (2, 3), (M, 2)]:
+        expected = np.array(mesh.cmap(mesh.norm(values[row - 1, col - 1])))
         np.testing.assert_allclose(pixel_rgba(fig.fig, fig.ax, col, row), expected, atol=2 / 255)
+    np.testing.assert_allclose(pixel_rgba(fig.fig, fig.ax, 4, 3), [1.0, 1.0, 1.0, 1.0])  # nan: the white background
     assert fig.ax.get_xlim() == (0.5, N + 0.5)
-    assert "colorbar" in fig.artists
+    assert fig.ax.get_ylim() == (-0.75, M + 0.5)  # down to the sink box
+    assert fig.artists["colorbar"].mappable is mesh
+    assert mesh.get_clim() == (0.0, M * N - 1.0)
 
 
 def test_grid_world_policy_arrows_follow_action_vectors():
@@ -322,15 +346,20 @@ def test_grid_world_trajectories_and_jitter():
 
 def test_grid_world_update_replaces_values_and_policy():
     fig = plots.grid_world((M, N), **HIKE)
-    assert not fig.artists["values"].get_visible()
+    assert not fig.artists["values"].get_visible() and "colorbar" not in fig.artists
     values = np.linspace(0, 1, M * N).reshape(M, N)
     policy = np.full((M, N), 2)
     fig.update(values=values, policy=policy)
-    np.testing.assert_array_equal(fig.artists["values"].get_array(), values)
+    mesh = fig.artists["values"]
+    assert mesh.get_visible() and fig.artists["colorbar"].mappable is mesh
+    np.testing.assert_array_equal(mesh.get_array(), values)
     assert fig.artists["values"].get_clim() == (0.0, 1.0)
     u, _ = arrows(fig.artists["policy"], (M, N))
     assert u[M - 1, 0] == 1.0
+    colorbar = fig.artists["colorbar"]
     fig.update(values=2 * values)
+    assert fig.artists["values"] is mesh and fig.artists["colorbar"] is colorbar  # updated in place
+    np.testing.assert_array_equal(mesh.get_array(), 2 * values)
     assert fig.artists["values"].get_clim() == (0.0, 2.0)
     u2, _ = arrows(fig.artists["policy"], (M, N))
     np.testing.assert_array_equal(np.ma.getmaskarray(u2), np.ma.getmaskarray(u))
@@ -366,11 +395,18 @@ def test_heatmap_puts_time_on_x_and_state_on_y():
     array = np.arange(12, dtype=float).reshape(3, 4)  # (T, S) = (3, 4)
     fig = plots.heatmap(array, xlabel="time t", ylabel="state s", title="V")
     image = fig.artists["image"]
+    assert isinstance(image, QuadMesh) and image.get_zorder() == 0
+    assert image.get_array().shape == (4, 3)  # (S, T)
     np.testing.assert_array_equal(image.get_array(), array.T)
-    assert tuple(image.get_extent()) == (-0.5, 2.5, -0.5, 3.5)
-    for t, s in [(0, 0), (2, 0), (0, 3), (1, 2)]:
+    # array.T[s, t] spans x in [t - 0.5, t + 0.5] and y in [s - 0.5, s + 0.5]
+    xs, ys = mesh_edges(image)
+    np.testing.assert_array_equal(xs, [-0.5, 0.5, 1.5, 2.5])
+    np.testing.assert_array_equal(ys, [-0.5, 0.5, 1.5, 2.5, 3.5])
+    assert fig.ax.get_xlim() == (-0.5, 2.5) and fig.ax.get_ylim() == (-0.5, 3.5)
+    for t, s in [(0, 0), (2, 0), (0, 3), (1, 2), (2, 3)]:
         expected = np.array(image.cmap(image.norm(array[t, s])))
         np.testing.assert_allclose(pixel_rgba(fig.fig, fig.ax, t, s), expected, atol=2 / 255)
+    assert fig.artists["colorbar"].mappable is image
     assert fig.ax.get_xlabel() == "time t" and fig.ax.get_ylabel() == "state s"
     assert fig.ax.get_title() == "V"
     assert image.get_clim() == (0.0, 11.0)
@@ -381,11 +417,55 @@ def test_heatmap_update_rescales_and_reshapes():
     new = np.arange(10, dtype=float).reshape(5, 2) - 3.0
     fig.update(new)
     image = fig.artists["image"]
+    assert image.get_array().shape == (2, 5)
     np.testing.assert_array_equal(image.get_array(), new.T)
     assert image.get_clim() == (-3.0, 6.0)
-    assert tuple(image.get_extent()) == (-0.5, 4.5, -0.5, 1.5)
-    assert fig.ax.get_xlim() == (-0.5, 4.5)
+    xs, ys = mesh_edges(image)
+    np.testing.assert_array_equal(xs, np.arange(-0.5, 5.0))
+    np.testing.assert_array_equal(ys, [-0.5, 0.5, 1.5])
+    assert fig.ax.get_xlim() == (-0.5, 4.5) and fig.ax.get_ylim() == (-0.5, 1.5)
+    for t, s in [(0, 0), (4, 0), (0, 1), (3, 1)]:
+        expected = np.array(image.cmap(image.norm(new[t, s])))
+        np.testing.assert_allclose(pixel_rgba(fig.fig, fig.ax, t, s), expected, atol=2 / 255)
+
+
+def test_heatmap_nan_cells_are_blank():
+    array = np.arange(6, dtype=float).reshape(3, 2)
+    array[1, 0] = np.nan
+    fig = plots.heatmap(array, xlabel="t", ylabel="s")
+    image = fig.artists["image"]
+    assert image.get_clim() == (0.0, 5.0)
+    np.testing.assert_allclose(pixel_rgba(fig.fig, fig.ax, 1, 0), [1.0, 1.0, 1.0, 1.0])  # the white background
+    np.testing.assert_allclose(pixel_rgba(fig.fig, fig.ax, 1, 1), image.cmap(image.norm(3.0)), atol=2 / 255)
+    fig.update(np.where(np.isnan(array), 0.0, np.nan))  # same shape: only the former nan is colored
+    assert fig.artists["image"] is image
+    np.testing.assert_allclose(pixel_rgba(fig.fig, fig.ax, 1, 0), image.cmap(image.norm(0.0)), atol=2 / 255)
+    np.testing.assert_allclose(pixel_rgba(fig.fig, fig.ax, 1, 1), [1.0, 1.0, 1.0, 1.0])
+
+
+def test_heatmap_reshaping_update_replaces_the_mesh_and_the_colorbar_follows():
+    fig = plots.heatmap(np.arange(12, dtype=float).reshape(3, 4), xlabel="t", ylabel="s", cmap="magma")
+    old, colorbar = fig.artists["image"], fig.artists["colorbar"]
+    fig.update(np.ones((3, 4)) * np.arange(4.0))  # same shape: the same mesh
+    assert fig.artists["image"] is old
+
+    new_array = np.arange(10, dtype=float).reshape(5, 2) + 20.0
+    fig.update(new_array)
+    mesh = fig.artists["image"]
+    assert mesh is not old and old.axes is None and old not in fig.ax.collections
+    assert [c for c in fig.ax.collections if isinstance(c, QuadMesh)] == [mesh]
+    assert mesh.get_zorder() == 0 and mesh.cmap.name == "magma"
+    np.testing.assert_array_equal(mesh.get_array(), new_array.T)
+    assert fig.artists["colorbar"] is colorbar and colorbar.mappable is mesh and mesh.colorbar is colorbar
+    assert mesh.get_clim() == (20.0, 29.0)
     fig.fig.canvas.draw()
+    assert colorbar.ax.get_ylim() == (20.0, 29.0)
+    mesh.set_clim(0.0, 50.0)  # as a notebook does after update: the colorbar follows the new mesh
+    fig.fig.canvas.draw()
+    assert colorbar.ax.get_ylim() == (0.0, 50.0)
+    fig.update(new_array - 5.0)
+    fig.fig.canvas.draw()
+    assert fig.artists["image"] is mesh and colorbar.ax.get_ylim() == (15.0, 24.0)
 
 
 def test_heatmap_discrete_policy_has_one_color_per_action():
@@ -399,10 +479,15 @@ def test_heatmap_discrete_policy_has_one_color_per_action():
     np.testing.assert_array_equal(fig.artists["colorbar"].get_ticks(), [0, 1, 2, 3])
     for t, s in [(0, 0), (2, 2), (1, 0)]:
         np.testing.assert_allclose(pixel_rgba(fig.fig, fig.ax, t, s), colors[policy[t, s]], atol=2 / 255)
-    fig.update(np.array([[1, 2], [2, 1]]))
+    reshaped = np.array([[1, 2], [2, 1], [1, 1]])  # (3, 3) -> (3, 2): a new mesh
+    fig.update(reshaped)
+    image = fig.artists["image"]
+    assert fig.artists["colorbar"].mappable is image
+    np.testing.assert_array_equal(image.get_array(), reshaped.T)
     np.testing.assert_array_equal(fig.artists["colorbar"].get_ticks(), [1, 2])
     assert image.cmap(image.norm(1)) != image.cmap(image.norm(2))
-    fig.fig.canvas.draw()
+    for t, s in [(0, 0), (0, 1), (1, 0), (2, 1)]:
+        np.testing.assert_allclose(pixel_rgba(fig.fig, fig.ax, t, s), image.cmap(image.norm(reshaped[t, s])), atol=2 / 255)
 
 
 def test_heatmap_rejects_bad_inputs():

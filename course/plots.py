@@ -141,9 +141,50 @@ class UpdatableFigure:
         self.fig = fig
         self.ax = ax
         self.artists = artists
+        self.held_limits = {"x": None, "y": None}
+        self._fitted_limits = None  # (x_lo, x_hi, y_lo, y_hi) fitted to the data by the last update
 
     def update(self, *args, **kwargs) -> None:  # pragma: no cover - every subclass overrides it
         raise NotImplementedError
+
+    def hold_limits(self, xlim=None, ylim=None) -> None:
+        """Keep the axis limits fixed from one update to the next, widened only to show all the data.
+
+        By default each update fits the limits to the new data, so the axes move under the
+        eye when a slider moves (and every tick label is laid out again, the most costly
+        part of a redraw).  Held limits are kept as long as the data fits in them; data
+        outside them widens them (an update never hides data).  Pass limits that cover the
+        data of the whole slider range.
+
+        Parameters
+        ----------
+        xlim, ylim : (float, float), optional
+            ``(lo, hi)`` with ``lo < hi``, finite; None lets that axis follow the data.
+
+        Raises
+        ------
+        ValueError
+            On limits that are not two finite numbers with ``lo < hi``.
+        """
+        for axis, limits in (("x", xlim), ("y", ylim)):
+            if limits is None:
+                self.held_limits[axis] = None
+                continue
+            try:
+                lo, hi = (float(v) for v in limits)
+            except (TypeError, ValueError):
+                raise ValueError(f"{axis}lim must be two numbers (lo, hi), got {limits!r}") from None
+            if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+                raise ValueError(f"{axis}lim must be finite with lo < hi, got {limits!r}")
+            self.held_limits[axis] = (lo, hi)
+        self._set_limits(*(self._fitted_limits or (*self.ax.get_xlim(), *self.ax.get_ylim())))
+
+    def _set_limits(self, x_lo, x_hi, y_lo, y_hi) -> None:
+        """Show [x_lo, x_hi] x [y_lo, y_hi], the limits fitted to the data: held limits widened to them, if any."""
+        self._fitted_limits = (x_lo, x_hi, y_lo, y_hi)
+        for axis, lo, hi, setter in (("x", x_lo, x_hi, self.ax.set_xlim), ("y", y_lo, y_hi, self.ax.set_ylim)):
+            held = self.held_limits[axis]
+            setter(*((lo, hi) if held is None else (min(held[0], lo), max(held[1], hi))))
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(artists={sorted(self.artists)})"
@@ -260,8 +301,7 @@ class ReturnLawFigure(UpdatableFigure):
         else:
             pad = 0.5 * width + 0.05 * (atoms[-1] - atoms[0])
             lo, hi = atoms[0] - pad, atoms[-1] + pad
-        self.ax.set_xlim(lo, hi)
-        self.ax.set_ylim(0.0, 1.45 * probs.max())  # headroom for the legend
+        self._set_limits(lo, hi, 0.0, 1.45 * probs.max())  # headroom for the legend
 
 
 def return_law(law, alpha=0.1, ax=None, title=None) -> ReturnLawFigure:
@@ -712,8 +752,7 @@ class HeatmapFigure(UpdatableFigure):
         colorbar.update_normal(mesh)
         self.artists["image"] = mesh
         n_times, n_states = arr.shape
-        self.ax.set_xlim(-0.5, n_times - 0.5)
-        self.ax.set_ylim(-0.5, n_states - 0.5)
+        self._set_limits(-0.5, n_times - 0.5, -0.5, n_states - 0.5)
         return mesh
 
 
@@ -834,11 +873,11 @@ class CurvesFigure(UpdatableFigure):
         else:
             bands.set_verts(_band_verts(x, lower, upper), closed=True)
             lo, hi = min(means.min(), lower.min()), max(means.max(), upper.max())
-        if self._logx:
-            self.ax.set_xlim(x.min(), x.max())
+        if self._logx or x.max() > x.min():
+            x_lo, x_hi = x.min(), x.max()
         else:
-            self.ax.set_xlim(*((x.min(), x.max()) if x.max() > x.min() else _padded_limits(x.min(), x.max())))
-        self.ax.set_ylim(*_padded_limits(float(lo), float(hi)))
+            x_lo, x_hi = _padded_limits(x.min(), x.max())
+        self._set_limits(x_lo, x_hi, *_padded_limits(float(lo), float(hi)))
 
 
 def _check_x(x, logx: bool) -> np.ndarray:

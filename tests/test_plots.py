@@ -191,6 +191,62 @@ def test_return_law_marks_match_the_definitions(atoms, alpha, seed):
     plt.close(fig.fig)
 
 
+def test_held_limits_stay_while_the_data_fits_and_widen_to_show_all_of_it():
+    fig = plots.return_law(HandLaw([1.0, 2.0], [0.5, 0.5]), alpha=0.5)
+    fig.hold_limits(xlim=(-0.5, 10.5), ylim=(0.0, 1.5))
+    assert fig.ax.get_xlim() == (-0.5, 10.5) and fig.ax.get_ylim() == (0.0, 1.5)
+    fig.update(HandLaw([3.0, 4.0, 9.0], [0.2, 0.3, 0.5]))
+    assert fig.ax.get_xlim() == (-0.5, 10.5) and fig.ax.get_ylim() == (0.0, 1.5)
+    # a law beyond the held range widens it to the limits an unheld figure fits to that law
+    wide = HandLaw([2.0, 14.0], [0.05, 0.95])
+    fig.update(wide)
+    free = plots.return_law(wide)
+    free_lo, free_hi = free.ax.get_xlim()
+    assert free_hi > 10.5
+    assert fig.ax.get_xlim() == (min(-0.5, free_lo), free_hi)
+    assert free.ax.get_ylim() == (0.0, pytest.approx(1.45 * 0.95)) and fig.ax.get_ylim() == (0.0, 1.5)
+    centers, heights, widths, _ = bar_data(fig.artists["bars"])
+    assert fig.ax.get_xlim()[1] > 14.0 + widths.max() / 2      # every bar is shown
+    fig.update(HandLaw([5.0], [1.0]))                          # back inside: the held limits again
+    assert fig.ax.get_xlim() == (-0.5, 10.5) and fig.ax.get_ylim() == (0.0, 1.5)
+    fig.hold_limits(xlim=(-0.5, 10.5), ylim=(0.0, 1.0))         # a law taller than held: widened
+    assert fig.ax.get_ylim() == (0.0, 1.45)
+    fig.hold_limits()                                          # released: the limits follow the data
+    single = plots.return_law(HandLaw([5.0], [1.0]))
+    assert fig.ax.get_xlim() == single.ax.get_xlim() == (2.5, 7.5)
+    assert fig.ax.get_ylim() == single.ax.get_ylim()
+
+
+def test_held_limits_of_curves_and_heatmaps():
+    x = np.arange(5.0)
+    curves = plots.curves(x, np.stack([x, -x]))
+    curves.hold_limits(ylim=(-10.0, 10.0))
+    curves.update(np.stack([x / 2, -x / 2]))
+    assert curves.ax.get_ylim() == (-10.0, 10.0)
+    assert curves.ax.get_xlim() == (0.0, 4.0)                   # x still follows the data
+    curves.update(np.stack([3 * x, -x]))
+    assert curves.ax.get_ylim()[0] == -10.0 and curves.ax.get_ylim()[1] > 12.0
+    heat = plots.heatmap(np.zeros((4, 3)), xlabel="t", ylabel="s")
+    heat.hold_limits(xlim=(-0.5, 9.5))
+    assert heat.ax.get_xlim() == (-0.5, 9.5) and heat.ax.get_ylim() == (-0.5, 2.5)
+    heat.update(np.ones((2, 3)))                                # fewer weeks: the frame stays
+    assert heat.ax.get_xlim() == (-0.5, 9.5)
+    heat.update(np.ones((12, 5)))                               # more than held: widened, nothing hidden
+    assert heat.ax.get_xlim() == (-0.5, 11.5) and heat.ax.get_ylim() == (-0.5, 4.5)
+
+
+@pytest.mark.parametrize("limits, message", [
+    ((1.0, 1.0), "lo < hi"), ((2.0, 1.0), "lo < hi"), ((0.0, np.inf), "finite"), ((0.0, np.nan), "finite"),
+    ((1.0,), "two numbers"), ("ab", "two numbers"), (3.0, "two numbers"),
+])
+def test_hold_limits_rejects_bad_limits(limits, message):
+    fig = plots.return_law(HandLaw([1.0], [1.0]))
+    with pytest.raises(ValueError, match=message):
+        fig.hold_limits(xlim=limits)
+    with pytest.raises(ValueError, match="ylim"):
+        fig.hold_limits(ylim=limits)
+
+
 def test_return_law_draws_on_given_axes():
     fig, (ax1, ax2) = plt.subplots(1, 2)
     out = plots.return_law(SMALL, ax=ax2)
